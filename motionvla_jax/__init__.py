@@ -1,0 +1,1 @@
+"""motionvla-jax."""

@@ -1,0 +1,98 @@
+"""Weight conversion between Hugging Face checkpoints and our NNX models.
+
+One module per HF kind (``qwen2``, ``siglip``, ``dinov2``), each exposing ``matches(config_json)``,
+``config_from_hf(config_json)``, ``import_hf(hf_dir) -> (config, nnx.State)`` and
+``verify(hf_dir) -> max_abs_diff``. This package also writes and reads the converted result: an orbax
+params checkpoint plus a JSON file naming the kind and our config.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import json
+import os
+from typing import Any
+
+KIND_MODULES = {
+    "qwen2": "motionvla_jax.convert.qwen2",
+    "siglip": "motionvla_jax.convert.siglip",
+    "dinov2": "motionvla_jax.convert.dinov2",
+}
+PARAMS_DIR = "params"
+CONFIG_FILE = "model_config.json"
+
+
+class UnknownCheckpointKindError(ValueError):
+    """An HF config.json that none of the converters recognises."""
+
+
+class OutputExistsError(ValueError):
+    """An output directory that already holds a converted checkpoint."""
+
+
+def kind_module(kind: str):
+    if kind not in KIND_MODULES:
+        raise UnknownCheckpointKindError(f"unknown checkpoint kind {kind!r}; known: {sorted(KIND_MODULES)}")
+    return importlib.import_module(KIND_MODULES[kind])
+
+
+def detect_kind(hf_config: dict, *, source: str = "config.json") -> str:
+    """The kind whose module ``matches`` the config; modules not yet available are skipped."""
+    for kind, module_name in KIND_MODULES.items():
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as err:
+            if err.name == module_name:
+                continue
+            raise
+        if module.matches(hf_config):
+            return kind
+    raise UnknownCheckpointKindError(
+        f"{source}: model_type {hf_config.get('model_type')!r} / architectures {hf_config.get('architectures')} "
+        f"matches none of {sorted(KIND_MODULES)}"
+    )
+
+
+def save_converted(out_dir: str | os.PathLike, kind: str, config: Any, state: Any, *, source: str = "") -> str:
+    """Write ``state`` as an orbax params checkpoint under ``out_dir/params`` and our config as JSON."""
+    import orbax.checkpoint as ocp
+    from flax import nnx
+
+    out_dir = os.path.abspath(os.fspath(out_dir))
+    os.makedirs(out_dir, exist_ok=True)
+    params_dir = os.path.join(out_dir, PARAMS_DIR)
+    if os.path.exists(params_dir):
+        raise OutputExistsError(f"{params_dir} already exists; choose an empty --out directory")
+    checkpointer = ocp.StandardCheckpointer()
+    checkpointer.save(params_dir, nnx.to_pure_dict(state))
+    checkpointer.wait_until_finished()
+    with open(os.path.join(out_dir, CONFIG_FILE), "w") as fh:
+        json.dump({"kind": kind, "source": source, "config": dataclasses.asdict(config)}, fh, indent=2)
+    return out_dir
+
+
+def load_converted(out_dir: str | os.PathLike, abstract_state: Any | None = None) -> tuple[str, dict, Any]:
+    """``(kind, config dict, params)`` from ``save_converted``'s directory.
+
+    With ``abstract_state`` (e.g. from ``nnx.get_abstract_model``) params come back as an nnx State
+    with its shardings; without it, as the pure dict of arrays orbax stored.
+    """
+    import jax
+    import orbax.checkpoint as ocp
+    from flax import nnx
+
+    out_dir = os.path.abspath(os.fspath(out_dir))
+    config_path = os.path.join(out_dir, CONFIG_FILE)
+    if not os.path.exists(config_path):
+        raise FileNotFoundError(f"{config_path} not found (not a converted checkpoint)")
+    with open(config_path) as fh:
+        meta = json.load(fh)
+    checkpointer = ocp.StandardCheckpointer()
+    params_dir = os.path.join(out_dir, PARAMS_DIR)
+    if abstract_state is None:
+        return meta["kind"], meta["config"], checkpointer.restore(params_dir)
+    restored = checkpointer.restore(params_dir, nnx.to_pure_dict(abstract_state))
+    state = jax.tree.map(lambda x: x, abstract_state)  # a fresh State, so the caller's target stays abstract
+    nnx.replace_by_pure_dict(state, restored)
+    return meta["kind"], meta["config"], state

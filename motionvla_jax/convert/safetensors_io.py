@@ -1,0 +1,148 @@
+"""Read and write Hugging Face safetensors checkpoints: one file, or shards named by an index.
+
+Reading is lazy: tensors are loaded one at a time from the file that holds them, so a multi-GB
+checkpoint never has to fit in memory twice.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator, Mapping
+
+import numpy as np
+
+SINGLE_FILE = "model.safetensors"
+INDEX_FILE = "model.safetensors.index.json"
+
+
+class CheckpointFormatError(ValueError):
+    """A safetensors checkpoint whose files or index are inconsistent."""
+
+
+class SafetensorsReader:
+    """Tensor name -> numpy array over a checkpoint directory (``with`` closes the files)."""
+
+    def __init__(self, hf_dir: str | os.PathLike):
+        self.hf_dir = os.fspath(hf_dir)
+        if not os.path.isdir(self.hf_dir):
+            raise FileNotFoundError(f"checkpoint directory {self.hf_dir} does not exist")
+        self._file_of: dict[str, str] = self._locate_tensors()
+        self._handles: dict[str, object] = {}
+
+    def _locate_tensors(self) -> dict[str, str]:
+        index_path = os.path.join(self.hf_dir, INDEX_FILE)
+        single_path = os.path.join(self.hf_dir, SINGLE_FILE)
+        if os.path.exists(index_path):
+            with open(index_path) as fh:
+                try:
+                    weight_map = json.load(fh)["weight_map"]
+                except (json.JSONDecodeError, KeyError) as err:
+                    raise CheckpointFormatError(f"{index_path}: not a safetensors index ({err})") from None
+            for name, file in sorted(set(weight_map.items())):
+                if not os.path.exists(os.path.join(self.hf_dir, file)):
+                    raise FileNotFoundError(f"{index_path}: tensor {name!r} lives in {file}, which is missing")
+            file_of = dict(weight_map)
+            self._check_index_matches_files(index_path, file_of)
+            return file_of
+        if os.path.exists(single_path):
+            from safetensors import safe_open
+
+            with safe_open(single_path, framework="numpy") as fh:
+                return {name: SINGLE_FILE for name in fh.keys()}
+        raise FileNotFoundError(f"{self.hf_dir}: neither {SINGLE_FILE} nor {INDEX_FILE} found")
+
+    def _check_index_matches_files(self, index_path: str, file_of: dict[str, str]) -> None:
+        from safetensors import safe_open
+
+        for file in sorted(set(file_of.values())):
+            with safe_open(os.path.join(self.hf_dir, file), framework="numpy") as fh:
+                present = set(fh.keys())
+            listed = {n for n, f in file_of.items() if f == file}
+            if listed - present:
+                raise CheckpointFormatError(
+                    f"{index_path}: tensors {sorted(listed - present)[:5]} are listed in {file} but absent from it"
+                )
+
+    def _handle(self, file: str):
+        if file not in self._handles:
+            from safetensors import safe_open
+
+            self._handles[file] = safe_open(os.path.join(self.hf_dir, file), framework="numpy").__enter__()
+        return self._handles[file]
+
+    def keys(self) -> list[str]:
+        return sorted(self._file_of)
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._file_of
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.keys())
+
+    def __len__(self) -> int:
+        return len(self._file_of)
+
+    def file_of(self, name: str) -> str:
+        return self._file_of[name]
+
+    def shape(self, name: str) -> tuple[int, ...]:
+        return tuple(self._handle(self._file_of[name]).get_slice(name).get_shape())
+
+    def get(self, name: str) -> np.ndarray:
+        if name not in self._file_of:
+            raise KeyError(f"{self.hf_dir}: no tensor named {name!r}")
+        return self._handle(self._file_of[name]).get_tensor(name)
+
+    def close(self) -> None:
+        for handle in self._handles.values():
+            handle.__exit__(None, None, None)
+        self._handles.clear()
+
+    def __enter__(self) -> SafetensorsReader:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def write_safetensors(
+    tensors: Mapping[str, np.ndarray],
+    out_dir: str | os.PathLike,
+    *,
+    max_shard_bytes: int | None = None,
+    metadata: Mapping[str, str] | None = None,
+) -> list[str]:
+    """Write ``tensors`` as ``model.safetensors``, or as shards plus an index when over ``max_shard_bytes``.
+
+    Returns the written file names. ``metadata`` defaults to ``{"format": "pt"}``, which transformers expects.
+    """
+    from safetensors.numpy import save_file
+
+    out_dir = os.fspath(out_dir)
+    os.makedirs(out_dir, exist_ok=True)
+    metadata = dict(metadata or {"format": "pt"})
+    names = list(tensors)
+    shards: list[list[str]] = [[]]
+    size = 0
+    for name in names:
+        nbytes = int(np.asarray(tensors[name]).nbytes)
+        if max_shard_bytes is not None and shards[-1] and size + nbytes > max_shard_bytes:
+            shards.append([])
+            size = 0
+        shards[-1].append(name)
+        size += nbytes
+    contiguous = {n: np.ascontiguousarray(tensors[n]) for n in names}
+    if len(shards) == 1:
+        save_file(contiguous, os.path.join(out_dir, SINGLE_FILE), metadata=metadata)
+        return [SINGLE_FILE]
+    files, weight_map = [], {}
+    for i, shard in enumerate(shards):
+        file = f"model-{i + 1:05d}-of-{len(shards):05d}.safetensors"
+        save_file({n: contiguous[n] for n in shard}, os.path.join(out_dir, file), metadata=metadata)
+        files.append(file)
+        weight_map.update({n: file for n in shard})
+    total = int(sum(a.nbytes for a in contiguous.values()))
+    with open(os.path.join(out_dir, INDEX_FILE), "w") as fh:
+        json.dump({"metadata": {"total_size": total}, "weight_map": weight_map}, fh, indent=2)
+    return files + [INDEX_FILE]

@@ -1,0 +1,114 @@
+"""TFRecord RLDS -> array_record, without TensorFlow or Beam: copy each serialized episode into an ArrayRecord
+file (``group_size:1`` for random access), copy ``features.json`` and rewrite ``dataset_info.json``.
+
+Shard names follow tfds' default template ``{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}``, one output shard per
+input shard, so the result is a normal tfds directory that ``builder_from_directory(...).as_data_source()`` reads.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import time
+from collections.abc import Callable, Iterable
+from pathlib import Path
+
+from motionvla_jax.data.sources import TFRecordShards, scan_tfrecord, tfrecord_frame
+
+FORMAT_SUFFIX = {"array_record": "array_record", "tfrecord": "tfrecord"}
+
+
+def shard_name(dataset: str, split: str, file_format: str, shard: int, num_shards: int) -> str:
+    return f"{dataset}-{split}.{FORMAT_SUFFIX[file_format]}-{shard:05d}-of-{num_shards:05d}"
+
+
+def rewrite_dataset_info(src_dir: Path, dst_dir: Path, file_format: str, shard_lengths: dict[str, list[int]]) -> None:
+    """Copy ``dataset_info.json`` setting ``fileFormat`` and each split's ``shardLengths``; copy ``features.json``."""
+    info = json.loads((src_dir / "dataset_info.json").read_text())
+    info["fileFormat"] = file_format
+    for split in info.get("splits", []):
+        if split["name"] in shard_lengths:
+            split["shardLengths"] = [str(n) for n in shard_lengths[split["name"]]]
+            split["filepathTemplate"] = "{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}"
+            split.pop("numBytes", None)  # byte counts of the old files no longer hold
+    (dst_dir / "dataset_info.json").write_text(json.dumps(info, indent=2))
+    if src_dir.resolve() != dst_dir.resolve():
+        shutil.copyfile(src_dir / "features.json", dst_dir / "features.json")
+
+
+class Progress:
+    """Records done / total with rate and ETA, printed at most every ``every_s`` seconds."""
+
+    def __init__(self, total: int, label: str, *, every_s: float = 2.0, stream=None,
+                 clock: Callable[[], float] = time.monotonic):
+        self.total, self.label, self.every_s = total, label, every_s
+        self.stream = stream if stream is not None else sys.stderr
+        self.clock = clock
+        self.start = self.last = clock()
+        self.done = 0
+
+    def update(self, n: int = 1) -> None:
+        self.done += n
+        now = self.clock()
+        if now - self.last >= self.every_s or self.done == self.total:
+            self.last = now
+            elapsed = max(now - self.start, 1e-9)
+            rate = self.done / elapsed
+            eta = (self.total - self.done) / rate if rate > 0 else float("inf")
+            print(f"{self.label}: {self.done}/{self.total} ({rate:.1f}/s, ETA {eta:.0f}s)", file=self.stream)
+
+
+def convert_tfrecord_to_array_record(src_dir: str | os.PathLike, dst_dir: str | os.PathLike, *,
+                                     progress_every_s: float = 2.0, stream=None) -> dict[str, list[int]]:
+    """Convert one prepared TFRecord dataset directory (``.../NAME/VERSION``) into array_record at ``dst_dir``.
+
+    Returns the shard lengths per split. Refuses to overwrite an existing prepared directory.
+    """
+    from array_record.python.array_record_module import ArrayRecordWriter
+
+    src, dst = Path(src_dir), Path(dst_dir)
+    info = json.loads((src / "dataset_info.json").read_text())
+    source_format = info.get("fileFormat", "tfrecord")  # older releases omit it; tfrecord was the only format
+    if source_format != "tfrecord":
+        raise ValueError(f"{src}: fileFormat is {source_format!r}; convert reads tfrecord datasets")
+    if (dst / "dataset_info.json").exists():
+        raise ValueError(f"{dst}: already holds a prepared dataset; remove it or choose another --out-dir")
+    import tensorflow_datasets as tfds
+
+    builder = tfds.builder_from_directory(str(src))
+    name = builder.info.name
+    splits = {s: [str(p) for p in builder.info.splits[s].filepaths] for s in builder.info.splits}
+    total = sum(len(scan_tfrecord(p)) for paths in splits.values() for p in paths)
+    progress = Progress(total, f"convert {name}", every_s=progress_every_s, stream=stream)
+    dst.mkdir(parents=True, exist_ok=True)
+    lengths: dict[str, list[int]] = {}
+    for split, paths in splits.items():
+        lengths[split] = []
+        for shard, path in enumerate(paths):
+            records = TFRecordShards([path], verify_crc=True)
+            out = dst / shard_name(name, split, "array_record", shard, len(paths))
+            writer = ArrayRecordWriter(str(out), "group_size:1")
+            for i in range(len(records)):
+                writer.write(records[i])
+                progress.update()
+            writer.close()
+            lengths[split].append(len(records))
+    rewrite_dataset_info(src, dst, "array_record", lengths)
+    return lengths
+
+
+def write_tfrecord_shards(records: Iterable[bytes], dst_dir: Path, dataset: str, split: str,
+                          num_shards: int) -> list[int]:
+    """Write serialized examples as ``num_shards`` TFRecord files (contiguous, near-equal); returns shard lengths."""
+    records = list(records)
+    bounds = [round(i * len(records) / num_shards) for i in range(num_shards + 1)]
+    lengths = []
+    for shard in range(num_shards):
+        chunk = records[bounds[shard]:bounds[shard + 1]]
+        with open(dst_dir / shard_name(dataset, split, "tfrecord", shard, num_shards), "wb") as f:
+            for record in chunk:
+                f.write(tfrecord_frame(record))
+        lengths.append(len(chunk))
+    return lengths

@@ -1,0 +1,97 @@
+"""`StandardEpisode`: one episode after its dataset's standardization, the same shape for every dataset."""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+
+import numpy as np
+
+from motionvla_jax.data.errors import EmptyEpisodeError, ImageDecodeError, MissingFieldError, NonFiniteError, ShapeError
+
+
+@dataclasses.dataclass(frozen=True)
+class StandardEpisode:
+    """A standardized episode.
+
+    ``actions`` are 7-D end-effector actions ``(dx, dy, dz, droll, dpitch, dyaw, gripper)`` with the gripper absolute,
+    1 = open and 0 = closed. ``states`` (where the dataset has an end-effector state) are
+    ``(x, y, z, roll, pitch, yaw, gripper)``: position, extrinsic-xyz euler angles of the end effector, and in the
+    last column the standardized gripper command (datasets measure gripper width in incomparable units, so the
+    command is the one gripper signal that means the same everywhere). ``images`` holds the primary camera either
+    decoded (uint8 [T, H, W, 3]) or as one encoded JPEG/PNG ``bytes`` per step; ``decode_images`` turns the latter
+    into the former.
+    """
+
+    dataset: str
+    episode: int | str
+    instruction: str
+    images: np.ndarray | tuple[bytes, ...]
+    actions: np.ndarray
+    states: np.ndarray | None
+    fps: float
+
+    def __post_init__(self):
+        where = dict(dataset=self.dataset, episode=self.episode)
+        actions = np.asarray(self.actions)
+        if actions.ndim != 2 or actions.shape[1] != 7:
+            raise ShapeError(f"actions must be [T, 7], got shape {actions.shape}", field="action", **where)
+        if actions.shape[0] == 0:
+            raise EmptyEpisodeError("episode has no steps", field="steps", **where)
+        _check_finite(actions, "action", where)
+        object.__setattr__(self, "actions", actions.astype(np.float32, copy=False))
+        if self.states is not None:
+            states = np.asarray(self.states)
+            if states.shape != actions.shape:
+                raise ShapeError(f"states must be [T, 7] like actions {actions.shape}, got {states.shape}",
+                                 field="observation/state", **where)
+            _check_finite(states, "observation/state", where)
+            object.__setattr__(self, "states", states.astype(np.float32, copy=False))
+        if not isinstance(self.instruction, str) or not self.instruction.strip():
+            raise MissingFieldError("language instruction is missing or empty", field="language_instruction", **where)
+        num_images = len(self.images)
+        if num_images != actions.shape[0]:
+            raise ShapeError(f"{num_images} images for {actions.shape[0]} actions", field="image", **where)
+        if isinstance(self.images, np.ndarray):
+            if self.images.dtype != np.uint8 or self.images.ndim != 4 or self.images.shape[-1] != 3:
+                raise ShapeError(f"images must be uint8 [T, H, W, 3], got {self.images.dtype} {self.images.shape}",
+                                 field="image", **where)
+        elif not all(isinstance(image, bytes) for image in self.images):
+            raise ShapeError("images must be a uint8 array or one encoded bytes object per step", field="image", **where)
+        if not (np.isfinite(self.fps) and self.fps > 0):
+            raise ValueError(f"dataset {self.dataset!r}: fps must be positive, got {self.fps}")
+
+    def __len__(self) -> int:
+        return int(self.actions.shape[0])
+
+    def decode_images(self) -> StandardEpisode:
+        """The same episode with images decoded to uint8 [T, H, W, 3]."""
+        if isinstance(self.images, np.ndarray):
+            return self
+        frames = [decode_image(data, dataset=self.dataset, episode=self.episode, step=t)
+                  for t, data in enumerate(self.images)]
+        shapes = {frame.shape for frame in frames}
+        if len(shapes) != 1:
+            raise ShapeError(f"frames of different sizes {sorted(shapes)}", field="image",
+                             dataset=self.dataset, episode=self.episode)
+        return dataclasses.replace(self, images=np.stack(frames))
+
+
+def decode_image(data: bytes, *, dataset: str, episode: int | str, step: int, field: str = "image") -> np.ndarray:
+    """Decode one JPEG/PNG image to uint8 [H, W, 3], raising ``ImageDecodeError`` that says where it came from."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(io.BytesIO(data)) as image:
+            array = np.asarray(image.convert("RGB"), dtype=np.uint8)
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as err:
+        raise ImageDecodeError(f"cannot decode image ({len(data)} bytes): {err}", dataset=dataset, episode=episode,
+                               step=step, field=field) from None
+    return array
+
+
+def _check_finite(values: np.ndarray, field: str, where: dict) -> None:
+    bad = ~np.isfinite(values)
+    if bad.any():
+        step, dim = (int(i) for i in np.argwhere(bad)[0])
+        raise NonFiniteError(f"non-finite value {values[step, dim]} in dimension {dim}", step=step, field=field, **where)

@@ -1,0 +1,57 @@
+"""On-disk cache of a dataset's index pass: episode lengths, skip counts and the labeler-signal quantiles.
+
+Indexing reads every episode of a split; on a real dataset that is the whole dataset, so it is done once and
+cached beside the data (like the statistics), keyed by the dataset's info, the split, the standardization's source
+and the labeler-signal code. A changed dataset or transform gets a new key, hence a fresh index.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import inspect
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+CACHE_VERSION = "motionvla-index-1"
+
+
+def cache_file(source, split: str, signal_code: tuple) -> Path | None:
+    """Where the index of a ``sources.StandardSource`` is cached, or None for other sources (nothing to key on)."""
+    from motionvla_jax.data import stats
+    from motionvla_jax.data.sources import StandardSource
+
+    if not isinstance(source, StandardSource):
+        return None
+    path = Path(source.raw.path)
+    digest = hashlib.sha256()
+    for part in (CACHE_VERSION, stats.statistics_key(path, source.spec, split),
+                 *(inspect.getsource(fn) for fn in signal_code)):
+        digest.update(part.encode())
+        digest.update(b"\0")
+    name = f"motionvla_index_{digest.hexdigest()[:32]}.npz"
+    if os.access(path, os.W_OK):
+        return path / name
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "motionvla" / name
+
+
+def load(path: Path | None) -> tuple[np.ndarray, dict[str, int], np.ndarray, np.ndarray] | None:
+    """(episode lengths, {reason: count}, signal q01, signal q99), or None when there is no readable cache."""
+    if path is None or not path.is_file():
+        return None
+    try:
+        with np.load(path) as data:
+            return (data["lengths"].astype(np.int32), json.loads(str(data["skips"])), data["q01"], data["q99"])
+    except (OSError, KeyError, ValueError):
+        return None  # a damaged cache file is rebuilt, never trusted
+
+
+def save(path: Path | None, lengths: np.ndarray, skipped: dict[str, int], q01: np.ndarray, q99: np.ndarray) -> None:
+    if path is None:
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, lengths=np.asarray(lengths, np.int32), skips=json.dumps(skipped), q01=q01, q99=q99)
+    tmp.replace(path)  # atomic: a concurrent reader sees the old file or the whole new one

@@ -1,0 +1,280 @@
+"""The training input pipeline on grain: step index -> shuffle -> mixture -> load/label/augment/tokenize -> Batch.
+
+Shape of the pipeline (all ``MapDataset`` stages are random access, so the iterator state is a few integers)::
+
+    per dataset: block-shuffled step rows .repeat()                  episodes globally, steps within blocks (order.py)
+    mix(datasets, weights x sizes)                                   OpenVLA's size-balanced mixture
+    .random_map(SampleLoader)                                        per-record RNG from (seed, position)
+    [process_index::process_count]                                   this host's shard
+    .to_iter_dataset() -> FoldSkips -> .batch(B) -> mp_prefetch(W) -> ToBatch
+
+``build_pipeline`` first indexes every dataset once (index.py: bad episodes skipped and counted, images never
+decoded) and takes the q01/q99 of the labeler's input signal on the way. ``SampleLoader`` (records.py) does the
+per-record work. Bad records found at load time (undecodable image, prompt longer than ``seq_len``) come out as
+``Skipped`` markers; ``FoldSkips`` drops them *before* batching, so every batch is full and fixed-shape, and
+forwards their counts with the next good record; ``ToBatch`` adds them to the iterator's ``SkipCounter`` in the
+main process. A dropped record is simply not used, so the output depends only on the pipeline position and a
+restored iterator continues exactly.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import grain
+import numpy as np
+
+from motionvla_jax import motion
+from motionvla_jax.batch import Batch
+from motionvla_jax.data import errors, index, index_cache, mixture, order, sharding, skips
+from motionvla_jax.data.episode import StandardEpisode
+from motionvla_jax.data.pipeline_config import PipelineConfig
+from motionvla_jax.data.records import BackendTokenizer, DatasetPlan, SampleLoader, Skipped, motion_signal
+from motionvla_jax.tokens import load_qwen_tokenizer
+
+__all__ = ["PipelineConfig", "Pipeline", "PipelineIterator", "build_pipeline", "record_seed"]
+
+logger = logging.getLogger(__name__)
+
+
+class FoldSkipsIterDataset(grain.IterDataset):
+    """Drops ``Skipped`` markers before batching and attaches their dense counts to the next good record."""
+
+    def __init__(self, parent: grain.IterDataset, num_datasets: int, max_consecutive: int = 1000):
+        super().__init__(parent)
+        self.num_datasets = num_datasets
+        self.max_consecutive = max_consecutive
+
+    def __iter__(self) -> grain.DatasetIterator:
+        return _FoldSkipsIterator(self._parent.__iter__(), self.num_datasets, self.max_consecutive)
+
+
+class _FoldSkipsIterator(grain.DatasetIterator):
+    def __init__(self, parent: grain.DatasetIterator, num_datasets: int, max_consecutive: int):
+        super().__init__(parent)
+        self.num_datasets = num_datasets
+        self.max_consecutive = max_consecutive
+
+    def __next__(self) -> dict[str, np.ndarray]:
+        counts = np.zeros((self.num_datasets, len(skips.REASONS)), np.int32)
+        while True:
+            element = next(self._parent)
+            if not isinstance(element, Skipped):
+                return {**element, "skips": counts}
+            counts[element.dataset_index, skips.REASON_INDEX[element.reason]] += 1
+            if counts.sum() >= self.max_consecutive:
+                raise ValueError(f"{counts.sum()} records in a row were bad data (last: dataset index "
+                                 f"{element.dataset_index}, {element.reason}); is a whole dataset broken?")
+
+    # Markers carry no state: the parent's position is the whole state, so restores are exact.
+    def get_state(self):
+        return self._parent.get_state()
+
+    def set_state(self, state):
+        self._parent.set_state(state)
+
+
+class ToBatchIterDataset(grain.IterDataset):
+    """Batched record dicts -> ``Batch``; the skip counts go into the iterator's ``SkipCounter`` (and the logs)."""
+
+    def __init__(self, parent: grain.IterDataset, datasets: Sequence[str], initial_skips: Mapping[str, int],
+                 log_every_s: float):
+        super().__init__(parent)
+        self.datasets = tuple(datasets)
+        self.initial_skips = dict(initial_skips)
+        self.log_every_s = log_every_s
+
+    def __iter__(self) -> PipelineIterator:
+        counter = skips.SkipCounter(self.datasets, log_every_s=self.log_every_s)
+        counter.load_state(self.initial_skips)
+        return PipelineIterator(self._parent.__iter__(), counter)
+
+
+
+class PipelineIterator(grain.DatasetIterator):
+    """Yields ``Batch``es; ``get_state``/``set_state`` cover the data position and the skip counts."""
+
+    def __init__(self, parent: grain.DatasetIterator, skip_counter: skips.SkipCounter):
+        super().__init__(parent)
+        self.skips = skip_counter
+
+    def __next__(self) -> Batch:
+        try:
+            element = next(self._parent)
+        except StopIteration:
+            self.skips.log()
+            raise
+        self.skips.add_dense(element["skips"].sum(axis=0))
+        self.skips.maybe_log()
+        return Batch(images=element["image"], tokens=element["tokens"], lengths=element["length"],
+                     loss_mask=element["loss_mask"], actions=element["action"], motion_codes=element["motion_code"],
+                     dataset_index=element["dataset_index"])
+
+    def get_state(self) -> dict[str, Any]:
+        return {"data": self._parent.get_state(), "skips": self.skips.to_state()}
+
+    def set_state(self, state: Mapping[str, Any]) -> None:
+        self._parent.set_state(state["data"])
+        self.skips.load_state(state["skips"])
+
+    def close(self) -> None:
+        self.skips.log()
+        super().close()
+
+
+@dataclasses.dataclass(frozen=True)
+class Pipeline:
+    """A built pipeline: ``iter(pipeline)`` gives a fresh ``PipelineIterator`` at the start of the data."""
+
+    config: PipelineConfig
+    plans: tuple[DatasetPlan, ...]
+    probabilities: np.ndarray  # sampling probability per plan
+    skips: skips.SkipCounter  # what indexing left out
+    dataset: grain.IterDataset
+    loader: SampleLoader
+    rows: grain.MapDataset  # this process's (dataset, episode, step) rows in reading order, before any skip
+
+    @property
+    def datasets(self) -> tuple[str, ...]:
+        return tuple(plan.name for plan in self.plans)
+
+    @property
+    def statistics(self) -> dict[str, Mapping[str, Any]]:
+        """``{dataset: {"action": ...}}`` in the dataset_statistics.json shape, to save with a checkpoint."""
+        return {plan.name: {"action": dict(plan.action_statistics)} for plan in self.plans}
+
+    def __iter__(self) -> PipelineIterator:
+        return iter(self.dataset)
+
+
+def _action_statistics(config: PipelineConfig, name: str, strict: bool) -> Mapping[str, Any]:
+    from motionvla_jax.data import stats
+
+    if config.statistics_path is not None:
+        table = stats.load_dataset_statistics(config.statistics_path)
+        if name not in table:
+            raise KeyError(f"{config.statistics_path}: no statistics for dataset {name!r} (has {sorted(table)})")
+        return table[name]["action"]
+    return stats.dataset_statistics(name, config.data_dir, skip_bad_episodes=not strict)["action"]
+
+
+def plan_dataset(config: PipelineConfig, name: str, source: Sequence, counter: skips.SkipCounter) -> DatasetPlan:
+    """Indexes one dataset (bad episodes skipped and counted; cached on disk for registry sources) and gathers its
+    statistics."""
+    from motionvla_jax.data import registry
+
+    spec = registry.get(name)
+    cache = index_cache.cache_file(source, config.split, (motion_signal, motion.from_states))
+    cached = index_cache.load(cache)
+    if cached is not None and not (config.strict and cached[1]):  # strict: re-read to raise the real error
+        lengths, skipped, q01, q99 = cached
+        logger.info("index of %s: %d episodes from %s", name, len(lengths), cache)
+        for reason, count in skipped.items():
+            counter.add(name, reason, count)
+        built = index.StepIndex(dataset=name, rows=index.rows_from_lengths(lengths), episode_lengths=lengths)
+    else:
+        signals = []
+
+        def load(episode: int) -> StandardEpisode:
+            loaded = source[episode]
+            signals.append(motion_signal(loaded))  # the labeler's input, for its q01/q99
+            return loaded
+
+        before = {r: counter.get(name, r) for r in skips.REASONS}
+        built = index.build_index(name, len(source), load, skips=counter, strict=config.strict)
+        q01, q99 = motion.action_stats(np.concatenate(signals)) if signals else (None, None)
+        if signals:
+            skipped = {r: counter.get(name, r) - before[r] for r in skips.REASONS if counter.get(name, r) > before[r]}
+            index_cache.save(cache, built.episode_lengths, skipped, q01, q99)
+    if len(built) == 0:
+        raise ValueError(f"dataset {name!r} under {config.data_dir}: no usable steps in split {config.split!r} "
+                         f"({counter.total(name)} episodes skipped: {counter.summary()})")
+    return DatasetPlan(name=name, fps=float(spec.fps), index=built,
+                       action_statistics=_action_statistics(config, name, config.strict),
+                       motion_q01=np.asarray(q01, np.float32), motion_q99=np.asarray(q99, np.float32))
+
+
+def _open_sources(config: PipelineConfig, names: Sequence[str]) -> list[Sequence]:
+    from motionvla_jax.data.sources import open_dataset
+
+    return [open_dataset(name, config.data_dir, config.split) for name in names]
+
+
+def build_pipeline(
+    config: PipelineConfig,
+    *,
+    sources: Mapping[str, Sequence] | None = None,
+    process_index: int | None = None,
+    process_count: int | None = None,
+) -> Pipeline:
+    """Indexes the datasets, builds the grain graph and returns the ``Pipeline``.
+
+    ``sources`` maps dataset name -> a sequence of ``StandardEpisode`` (default: opened from ``config.data_dir``);
+    it must be picklable when ``num_workers > 0``. Unknown dataset names are skipped and counted (``strict``:
+    raised). ``process_index/count`` default to jax's; each process reads a disjoint shard.
+    """
+    from motionvla_jax.data import registry
+
+    counter = skips.SkipCounter(config.datasets, log_every_s=config.log_every_s)
+    names = []
+    for name in config.datasets:
+        try:
+            registry.get(name)
+        except errors.UnknownDatasetError:
+            if config.strict:
+                raise
+            counter.add(name, "unknown_dataset")
+            logger.warning("data pipeline: unknown dataset %r left out of the mixture", name)
+            continue
+        names.append(name)
+    if not names:
+        raise errors.UnknownDatasetError(f"none of the datasets {config.datasets} is registered")
+    opened = [sources[name] for name in names] if sources is not None else _open_sources(config, names)
+    plans = tuple(plan_dataset(config, name, source, counter) for name, source in zip(names, opened))
+    weights = config.weights or (1.0,) * len(config.datasets)
+    kept_weights = [weights[config.datasets.index(name)] for name in names]
+    probabilities = mixture.mixture_weights(kept_weights, [len(p.index) for p in plans],
+                                            balance=config.balance_by_size)
+    counter.log()
+
+    per_dataset = []
+    for i, plan in enumerate(plans):
+        rows = np.concatenate([np.full((len(plan.index), 1), i, np.int32), plan.index.rows], axis=1)
+        if not config.shuffle:
+            ds = grain.MapDataset.source(rows)
+        elif config.shuffle_block_episodes is None:
+            ds = grain.MapDataset.source(rows).shuffle(seed=_derived_seed(config.seed, i))
+        else:
+            ds = order.BlockShuffleMapDataset(rows, plan.index.episode_lengths, config.shuffle_block_episodes,
+                                              _derived_seed(config.seed, i))
+        per_dataset.append(ds.repeat(config.num_epochs))
+    tokenizer = BackendTokenizer.from_hf(load_qwen_tokenizer(config.tokenizer_path))
+    loader = SampleLoader(config, plans, opened, tokenizer)
+    mixed = mixture.mix(per_dataset, probabilities)
+    rows = sharding.process_shard(mixed, process_index, process_count)
+    # The record RNG is keyed by the position in the whole mixture, so shards never share augmentation draws.
+    ds = mixed.random_map(loader, seed=record_seed(config.seed, len(plans)))
+    ds = sharding.process_shard(ds, process_index, process_count)
+    it = ds.to_iter_dataset(grain.ReadOptions(num_threads=config.read_threads, prefetch_buffer_size=config.prefetch))
+    it = FoldSkipsIterDataset(it, len(plans))
+    it = it.batch(config.batch_size, drop_remainder=True)
+    if config.num_workers > 0:
+        it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=config.num_workers,
+                                                         per_worker_buffer_size=config.prefetch))
+    it = ToBatchIterDataset(it, [p.name for p in plans], counter.to_state(), config.log_every_s)
+    return Pipeline(config=config, plans=plans, probabilities=probabilities, skips=counter, dataset=it,
+                    loader=loader, rows=rows)
+
+
+def _derived_seed(seed: int, stream: int) -> int:
+    """Independent 32-bit seeds for the per-dataset shuffles and the record RNG, from one config seed."""
+    return int(np.random.SeedSequence([seed, stream]).generate_state(1, dtype=np.uint32)[0])
+
+
+def record_seed(seed: int, num_datasets: int) -> int:
+    """Seed of the record RNG pool (after the ``num_datasets`` shuffle seeds): a record at mixture position i
+    draws from ``grain.experimental.RngPool(record_seed).acquire_rng(i)``."""
+    return _derived_seed(seed, num_datasets)

@@ -1,0 +1,87 @@
+"""`PipelineConfig`: everything that decides which batches the input pipeline produces, validated on construction."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from motionvla_jax import motion
+from motionvla_jax.data.augment import AugmentConfig
+from motionvla_jax.tokens import STAGES, PromptConfig
+
+MOTION_METHODS = ("adaptive", "fixed")
+
+
+@dataclasses.dataclass(frozen=True)
+class PipelineConfig:
+    """Everything that decides which batches the pipeline produces (plus how fast: workers, threads)."""
+
+    datasets: tuple[str, ...]
+    data_dir: str
+    stage: str = "pretrain"  # "pretrain" | "finetune" | "action_only" (tokens.STAGES)
+    batch_size: int = 8  # per process
+    seq_len: int = 128
+    weights: tuple[float, ...] | None = None  # one per dataset; default 1.0 each
+    balance_by_size: bool = True  # weights x number of steps (OpenVLA balance_weights)
+    split: str = "train"
+    image_size: int = 224
+    augment: bool = True  # training augmentation; False = plain resize (evaluation)
+    augment_config: AugmentConfig = AugmentConfig()
+    seed: int = 0
+    shuffle: bool = True
+    # Steps are shuffled within blocks of this many episodes (episodes themselves globally): one episode read serves
+    # all its steps (order.py). None = step-level global shuffle, which reads a whole episode for most samples.
+    shuffle_block_episodes: int | None = 32
+    num_epochs: int | None = None  # None repeats forever (training)
+    strict: bool = False  # raise on bad data instead of skipping and counting it
+    num_workers: int = 0  # grain worker processes (0 = load in this process)
+    read_threads: int = 1  # threads per process computing records (PIL releases the GIL while resampling)
+    prefetch: int = 4  # records buffered by the reader, batches buffered per worker
+    motion_method: str = "adaptive"
+    motion_config: motion.AdaptiveConfig | motion.FixedConfig | None = None
+    statistics_path: str | None = None  # dataset_statistics.json; None = computed once and cached by data.stats
+    tokenizer_path: str | None = None  # Qwen2.5 tokenizer dir; None = the shipped BPE files
+    prompt_config: PromptConfig = PromptConfig()
+    episode_cache: int | None = None  # episodes (+ motion codes) kept per process; None = 2 blocks per dataset
+    log_every_s: float = 60.0
+
+    def __post_init__(self):
+        if isinstance(self.datasets, str) or not self.datasets:
+            raise ValueError(f"PipelineConfig.datasets must be a non-empty tuple of names, got {self.datasets!r}")
+        object.__setattr__(self, "datasets", tuple(self.datasets))
+        if len(set(self.datasets)) != len(self.datasets):
+            raise ValueError(f"PipelineConfig.datasets names a dataset twice: {self.datasets}")
+        if self.weights is not None:
+            object.__setattr__(self, "weights", tuple(float(w) for w in self.weights))
+            if len(self.weights) != len(self.datasets) or any(not w >= 0 for w in self.weights):
+                raise ValueError(f"PipelineConfig.weights must be {len(self.datasets)} non-negative numbers "
+                                 f"(one per dataset), got {self.weights}")
+        if self.stage not in STAGES:
+            raise ValueError(f"PipelineConfig.stage must be one of {STAGES}, got {self.stage!r}")
+        for name in ("batch_size", "seq_len", "image_size", "prefetch", "read_threads"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"PipelineConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("shuffle_block_episodes", "episode_cache"):
+            if getattr(self, name) is not None and int(getattr(self, name)) < 1:
+                raise ValueError(f"PipelineConfig.{name} must be None or >= 1, got {getattr(self, name)}")
+        if self.num_workers < 0:
+            raise ValueError(f"PipelineConfig.num_workers must be >= 0, got {self.num_workers}")
+        if self.num_epochs is not None and self.num_epochs < 1:
+            raise ValueError(f"PipelineConfig.num_epochs must be None (forever) or >= 1, got {self.num_epochs}")
+        if not 0 <= self.seed < 2**31:
+            raise ValueError(f"PipelineConfig.seed must be in [0, 2**31), got {self.seed}")
+        if self.motion_method not in MOTION_METHODS:
+            raise ValueError(f"PipelineConfig.motion_method must be one of {MOTION_METHODS}, got "
+                             f"{self.motion_method!r}")
+        expected = motion.AdaptiveConfig if self.motion_method == "adaptive" else motion.FixedConfig
+        if self.motion_config is not None and not isinstance(self.motion_config, expected):
+            raise ValueError(f"PipelineConfig.motion_config must be a {expected.__name__} for method "
+                             f"{self.motion_method!r}, got {type(self.motion_config).__name__}")
+        if not self.log_every_s > 0:
+            raise ValueError(f"PipelineConfig.log_every_s must be > 0, got {self.log_every_s}")
+
+    @property
+    def cache_episodes(self) -> int:
+        """Capacity of the per-process episode cache: two shuffle blocks of every dataset unless set."""
+        if self.episode_cache is not None:
+            return self.episode_cache
+        return 2 * (self.shuffle_block_episodes or 16) * len(self.datasets)

@@ -1,0 +1,227 @@
+"""Random access to the raw episodes of an RLDS dataset on disk, in array_record or TFRecord, without TensorFlow.
+
+``EpisodeSource`` is a picklable sequence of raw episodes (nested dicts of numpy values, images left encoded as
+bytes, text as bytes). array_record is read through tfds' data source; TFRecord shards get a byte-offset index built
+from their record framing (length, masked crc32c, data, masked crc32c), and each record is deserialized with the
+dataset's own ``features.json``. ``StandardSource`` adds the registry's standardization on top.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from motionvla_jax.data import registry
+from motionvla_jax.data.episode import StandardEpisode
+from motionvla_jax.data.errors import DataError, DatasetNotFoundError
+
+
+def dataset_dir(name: str, data_dir: str | os.PathLike, version: str | None = None) -> Path:
+    """``DATA_DIR/NAME/VERSION`` of a registered dataset, checking that it holds a prepared tfds dataset.
+
+    Without ``version`` the registry's release versions are tried newest first.
+    """
+    spec = registry.get(name)
+    root = Path(data_dir) / name
+    candidates = (version,) if version else spec.versions
+    for candidate in candidates:
+        path = root / candidate
+        if (path / "dataset_info.json").is_file():
+            return path
+    found = sorted(p.name for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
+    raise DatasetNotFoundError(
+        f"dataset {name!r}: no dataset_info.json under {root}/{{{','.join(candidates)}}} "
+        f"(found versions: {found or 'none'}); expected the tfds layout DATA_DIR/NAME/VERSION/")
+
+
+def _image_skip_decoders(features) -> dict:
+    """A tfds decoders tree that leaves every Image feature encoded (bytes): decoding is the caller's choice."""
+    import tensorflow_datasets as tfds
+
+    def walk(feature):
+        if isinstance(feature, tfds.features.Image):
+            return tfds.decode.SkipDecoding()
+        if isinstance(feature, tfds.features.Dataset):
+            return walk(feature.feature)
+        if isinstance(feature, tfds.features.FeaturesDict):
+            tree = {key: walk(sub) for key, sub in feature.items()}
+            return {key: sub for key, sub in tree.items() if sub is not None} or None
+        return None
+
+    return walk(features) or {}
+
+
+class TFRecordShards:
+    """Random access to the records of TFRecord files through a byte-offset index (built by one header scan)."""
+
+    def __init__(self, paths: Sequence[str | os.PathLike], *, verify_crc: bool = False):
+        self.paths = [str(p) for p in paths]
+        self.verify_crc = verify_crc
+        self.index: list[tuple[int, int, int]] = []  # (file number, data offset, data length)
+        for number, path in enumerate(self.paths):
+            self.index.extend((number, offset, length) for offset, length in scan_tfrecord(path))
+        self._files: dict[int, Any] = {}
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def __getitem__(self, i: int) -> bytes:
+        number, offset, length = self.index[i]
+        handle = self._files.get(number)
+        if handle is None:
+            handle = self._files[number] = open(self.paths[number], "rb")  # noqa: SIM115 - kept open for reuse
+        handle.seek(offset)
+        data = handle.read(length + 4)
+        if len(data) != length + 4:
+            raise ValueError(f"{self.paths[number]}: record {i} is truncated")
+        if self.verify_crc and struct.unpack("<I", data[length:])[0] != masked_crc32c(data[:length]):
+            raise ValueError(f"{self.paths[number]}: record {i} fails its crc32c check")
+        return data[:length]
+
+    def __getstate__(self):
+        return {"paths": self.paths, "verify_crc": self.verify_crc, "index": self.index}
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._files = {}
+
+
+def scan_tfrecord(path: str | os.PathLike) -> list[tuple[int, int]]:
+    """(data offset, data length) of every record in one TFRecord file, reading only the 12-byte headers."""
+    out = []
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        pos = 0
+        while pos < size:
+            header = f.read(12)
+            if len(header) != 12:
+                raise ValueError(f"{path}: truncated record header at byte {pos}")
+            length, length_crc = struct.unpack("<QI", header)
+            if length_crc != masked_crc32c(header[:8]):
+                raise ValueError(f"{path}: bad length crc at byte {pos}; not a TFRecord file?")
+            out.append((pos + 12, length))
+            pos += 12 + length + 4
+            f.seek(pos)
+    return out
+
+
+def masked_crc32c(data: bytes) -> int:
+    """TFRecord's masked crc32c: rotate right by 15 and add a constant."""
+    import google_crc32c
+
+    crc = google_crc32c.value(data)
+    return (((crc >> 15) | (crc << 17)) + 0xA282EAD8) & 0xFFFFFFFF
+
+
+def tfrecord_frame(data: bytes) -> bytes:
+    """One record in TFRecord framing."""
+    header = struct.pack("<Q", len(data))
+    return header + struct.pack("<I", masked_crc32c(header)) + data + struct.pack("<I", masked_crc32c(data))
+
+
+class EpisodeSource(Sequence):
+    """Raw episodes of one prepared tfds dataset directory (``.../NAME/VERSION``), ``split`` or ``"all"`` splits.
+
+    Items are nested dicts as tfds stores them: ``steps`` (a sequence of step dicts) and ``episode_metadata``.
+    Images stay encoded (bytes). Picklable, so grain worker processes can hold one.
+    """
+
+    def __init__(self, path: str | os.PathLike, split: str = "train", *, verify_crc: bool = False):
+        self.path = Path(path)
+        self.split = split
+        self.verify_crc = verify_crc
+        if not (self.path / "dataset_info.json").is_file():
+            raise DatasetNotFoundError(f"{self.path}: no dataset_info.json (not a prepared tfds dataset directory)")
+        self._open()
+
+    def _open(self, tfrecord_parts: list[TFRecordShards] | None = None) -> None:
+        import tensorflow_datasets as tfds
+
+        builder = tfds.builder_from_directory(str(self.path))
+        self.info = builder.info
+        self.name = builder.info.name
+        self.file_format = builder.info.file_format.value
+        available = list(builder.info.splits)
+        splits = available if self.split == "all" else [self.split]
+        missing = [s for s in splits if s not in builder.info.splits]
+        if missing:
+            raise DatasetNotFoundError(f"{self.path}: no split {missing[0]!r}; available: {available}")
+        self._features = builder.info.features
+        self._decoders = _image_skip_decoders(self._features)
+        if self.file_format == "array_record":
+            self._parts = [builder.as_data_source(s, decoders=self._decoders) for s in splits]
+        elif self.file_format == "tfrecord":
+            self._parts = tfrecord_parts or [
+                TFRecordShards(builder.info.splits[s].filepaths, verify_crc=self.verify_crc) for s in splits]
+        else:
+            raise ValueError(f"{self.path}: file format {self.file_format!r} is not supported "
+                             "(array_record or tfrecord)")
+        self._offsets = [0]
+        for part in self._parts:
+            self._offsets.append(self._offsets[-1] + len(part))
+
+    def __len__(self) -> int:
+        return self._offsets[-1]
+
+    def locate(self, index: int) -> tuple[int, int]:
+        """Global episode index -> (part number, index inside that split)."""
+        if not -len(self) <= index < len(self):
+            raise IndexError(f"{self.name}: episode {index} out of range ({len(self)} episodes)")
+        index %= len(self)
+        for part, end in enumerate(self._offsets[1:]):
+            if index < end:
+                return part, index - self._offsets[part]
+        raise AssertionError("unreachable")
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        part, local = self.locate(index)
+        try:
+            if self.file_format == "array_record":
+                return self._parts[part][local]  # tfds reads and deserializes
+            return self._features.deserialize_example_np(self._parts[part][local], decoders=self._decoders)
+        except DataError:
+            raise
+        except Exception as err:  # a corrupt record: say which one instead of a parser traceback
+            raise DataError(f"cannot read record: {type(err).__name__}: {err}", dataset=self.name,
+                            episode=index, field="record", file=str(self.path)) from err
+
+    def raw_record(self, index: int) -> bytes:
+        """The serialized tf.train.Example of one episode (TFRecord sources only)."""
+        part, local = self.locate(index)
+        if self.file_format != "tfrecord":
+            raise ValueError(f"{self.path}: raw records are only kept for tfrecord sources")
+        return self._parts[part][local]
+
+    def __getstate__(self):
+        # The tfds objects are rebuilt on unpickling; a TFRecord offset index travels along instead of a re-scan.
+        tfrecord_parts = self._parts if self.file_format == "tfrecord" else None
+        return {"path": self.path, "split": self.split, "verify_crc": self.verify_crc,
+                "tfrecord_parts": tfrecord_parts}
+
+    def __setstate__(self, state):
+        tfrecord_parts = state.pop("tfrecord_parts")
+        self.__dict__.update(state)
+        self._open(tfrecord_parts)
+
+
+class StandardSource(Sequence):
+    """``StandardEpisode`` per index of a registered dataset: raw episode + the registry's standardization."""
+
+    def __init__(self, name: str, data_dir: str | os.PathLike, split: str = "train", *, version: str | None = None,
+                 verify_crc: bool = False):
+        self.spec = registry.get(name)
+        self.raw = EpisodeSource(dataset_dir(name, data_dir, version), split, verify_crc=verify_crc)
+
+    def __len__(self) -> int:
+        return len(self.raw)
+
+    def __getitem__(self, index: int) -> StandardEpisode:
+        return self.spec.standardize(self.raw[index], episode=index)
+
+
+def open_dataset(name: str, data_dir: str | os.PathLike, split: str = "train", **kwargs) -> StandardSource:
+    """Standardized episodes of registered dataset ``name`` under ``data_dir`` (tfds layout)."""
+    return StandardSource(name, data_dir, split, **kwargs)

@@ -1,0 +1,140 @@
+"""Per-dataset action statistics in OpenVLA's ``dataset_statistics.json`` shape, cached by dataset and transform.
+
+One pass over the episodes: each is standardized (images stay encoded, never decoded) and only its actions and
+states are kept. ``q01``/``q99`` are ``np.quantile`` over all transitions (REFERENCE_ALGORITHMS.md §2.3).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sys
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+
+from motionvla_jax.data import registry
+from motionvla_jax.data.errors import DataError
+
+# EEF_POS: six normalized dims, the gripper (absolute 0/1) is not normalized.
+ACTION_NORMALIZATION_MASK = (True, True, True, True, True, True, False)
+CACHE_VERSION = "motionvla-stats-1"
+
+
+def summarize(values: np.ndarray) -> dict[str, list[float]]:
+    """mean, std, min, max, q01, q99 over axis 0 of [N, D] values."""
+    values = np.asarray(values, dtype=np.float64)
+    if values.ndim != 2 or values.shape[0] == 0:
+        raise ValueError(f"need [N, D] values with N > 0, got shape {values.shape}")
+    return {"mean": values.mean(0).tolist(), "std": values.std(0).tolist(), "max": values.max(0).tolist(),
+            "min": values.min(0).tolist(), "q01": np.quantile(values, 0.01, axis=0).tolist(),
+            "q99": np.quantile(values, 0.99, axis=0).tolist()}
+
+
+def compute_statistics(episodes: Iterable[tuple[np.ndarray, np.ndarray | None]],
+                       mask: tuple[bool, ...] = ACTION_NORMALIZATION_MASK) -> dict:
+    """Statistics from (actions [T, 7], states [T, 7] | None) per episode, one entry in the OpenVLA shape."""
+    actions, states = [], []
+    for episode_actions, episode_states in episodes:
+        actions.append(np.asarray(episode_actions, np.float32))
+        if episode_states is not None:
+            states.append(np.asarray(episode_states, np.float32))
+    if not actions:
+        raise ValueError("no episodes to compute statistics from")
+    all_actions = np.concatenate(actions)
+    if len(mask) != all_actions.shape[1]:
+        raise ValueError(f"mask has {len(mask)} entries for {all_actions.shape[1]} action dims")
+    # Datasets without an EEF state get zero proprio statistics, as OpenVLA stores them.
+    proprio = np.concatenate(states) if states else np.zeros((1, all_actions.shape[1]), np.float32)
+    return {"action": {**summarize(all_actions), "mask": list(mask)}, "proprio": summarize(proprio),
+            "num_transitions": int(all_actions.shape[0]), "num_trajectories": len(actions)}
+
+
+def statistics_key(dataset_path: Path, spec: registry.DatasetSpec, split: str) -> str:
+    """sha256 of the dataset's info + features, the split and the standardization's source."""
+    digest = hashlib.sha256()
+    for part in (CACHE_VERSION, split, (dataset_path / "dataset_info.json").read_text(),
+                 (dataset_path / "features.json").read_text(), spec.source_fingerprint()):
+        digest.update(part.encode())
+        digest.update(b"\0")
+    return digest.hexdigest()
+
+
+def cache_path(dataset_path: Path, key: str, cache_dir: str | os.PathLike | None = None) -> Path:
+    """``DATASET_DIR/dataset_statistics_<key>.json``, or under a user cache dir when the dataset is read-only."""
+    filename = f"dataset_statistics_{key}.json"
+    if cache_dir is not None:
+        return Path(cache_dir) / filename
+    if os.access(dataset_path, os.W_OK):
+        return dataset_path / filename
+    root = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "motionvla"
+    return root / filename
+
+
+def dataset_statistics(name: str, data_dir: str | os.PathLike, *, split: str = "all", version: str | None = None,
+                       cache_dir: str | os.PathLike | None = None, use_cache: bool = True,
+                       skip_bad_episodes: bool = False, progress_every_s: float = 2.0, stream=None) -> dict:
+    """Statistics of registered dataset ``name`` (one OpenVLA-shaped entry), computed once and cached.
+
+    ``skip_bad_episodes=True`` leaves out episodes that raise a ``DataError`` and reports their count as
+    ``num_skipped_episodes``; by default the first bad episode raises.
+    """
+    from motionvla_jax.data.convert_format import Progress
+    from motionvla_jax.data.sources import StandardSource
+
+    stream = stream if stream is not None else sys.stderr
+    source = StandardSource(name, data_dir, split, version=version)
+    path = source.raw.path
+    target = cache_path(path, statistics_key(path, source.spec, split), cache_dir)
+    if use_cache and target.is_file():
+        print(f"stats {name}: cached {target}", file=stream)
+        return json.loads(target.read_text())
+    progress = Progress(len(source), f"stats {name}", every_s=progress_every_s, stream=stream)
+    skipped = 0
+
+    def episodes():
+        nonlocal skipped
+        for i in range(len(source)):
+            try:
+                episode = source[i]
+            except DataError as err:
+                if not skip_bad_episodes:
+                    raise
+                skipped += 1
+                print(f"stats {name}: skipping: {err}", file=stream)
+                continue
+            finally:
+                progress.update()
+            yield episode.actions, episode.states
+
+    entry = compute_statistics(episodes())
+    entry["num_skipped_episodes"] = skipped
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_suffix(".tmp")
+    tmp.write_text(json.dumps(entry, indent=2))
+    tmp.replace(target)  # atomic: a concurrent reader never sees half a file
+    return entry
+
+
+def save_dataset_statistics(statistics: dict[str, dict], path: str | os.PathLike) -> Path:
+    """Write ``{dataset_name: entry}`` as ``dataset_statistics.json`` (a directory gets that file name)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "dataset_statistics.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(statistics, indent=2))
+    return path
+
+
+def load_dataset_statistics(path: str | os.PathLike) -> dict[str, dict]:
+    path = Path(path)
+    if path.is_dir():
+        path = path / "dataset_statistics.json"
+    statistics = json.loads(path.read_text())
+    for name, entry in statistics.items():
+        for key in ("q01", "q99", "min", "max", "mask"):
+            if key not in entry.get("action", {}):
+                raise ValueError(f"{path}: dataset {name!r} action statistics lack {key!r}")
+    return statistics

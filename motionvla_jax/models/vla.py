@@ -1,0 +1,230 @@
+"""The VLA: fused DINOv2 + SigLIP patches, projected into Qwen2.5 and inserted after the first text token.
+
+Sequence layout (Prismatic, kept so MiniVLA-style checkpoints stay loadable): ``[token 0] + P patch
+embeddings + [tokens 1..L-1]``. Text position ``t > 0`` sits at sequence position ``t + P``. Token
+``t >= 1`` is predicted from the sequence position just before it, ``t + P - 1``: for ``t >= 2`` that is
+text position ``t - 1`` (the batch contract), for ``t = 1`` it is the last patch, as in Prismatic.
+Token 0 has no predictor, so ``loss_mask[:, 0]`` is ignored. Padding comes from ``lengths`` only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from motionvla_jax.models.fused import FusedBackbone, check_fusable
+from motionvla_jax.models.projector import Projector
+from motionvla_jax.models.qwen2 import Qwen2, QwenConfig, positions_from_valid
+from motionvla_jax.models.vision import ViTConfig
+from motionvla_jax.parallel.rules import constrain
+
+Freeze = Literal["none", "vision"]
+FREEZE_OPTIONS = ("none", "vision")
+
+
+class VLAInputError(ValueError):
+    """Images, tokens and lengths whose shapes do not fit together."""
+
+
+@dataclasses.dataclass(frozen=True)
+class VLAConfig:
+    llm: QwenConfig
+    dino: ViTConfig
+    siglip: ViTConfig
+    action_begin: int = 151665  # first of the action ids (Qwen2.5: <|extra_0|>)
+    num_action_tokens: int = 256
+    freeze: Freeze = "none"  # "vision": towers frozen (Prismatic vla-train); "none": all trainable (OpenVLA)
+
+    def __post_init__(self):
+        for name, kind in (("llm", QwenConfig), ("dino", ViTConfig), ("siglip", ViTConfig)):
+            if not isinstance(getattr(self, name), kind):
+                raise ValueError(f"VLAConfig.{name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}")
+        check_fusable(self.dino, self.siglip)
+        if self.num_action_tokens <= 0 or self.action_begin < 0:
+            raise ValueError(
+                f"VLAConfig action ids need action_begin >= 0 and num_action_tokens > 0, "
+                f"got {self.action_begin}, {self.num_action_tokens}"
+            )
+        if self.action_begin + self.num_action_tokens > self.llm.vocab:
+            raise ValueError(
+                f"VLAConfig action ids [{self.action_begin}, {self.action_begin + self.num_action_tokens}) "
+                f"do not fit the LLM vocabulary of {self.llm.vocab}"
+            )
+        if self.freeze not in FREEZE_OPTIONS:
+            raise ValueError(f"VLAConfig.freeze={self.freeze!r} is not one of {FREEZE_OPTIONS}")
+
+    @property
+    def num_patches(self) -> int:
+        return self.dino.num_patches
+
+    @property
+    def vision_width(self) -> int:
+        return self.dino.width + self.siglip.width
+
+    def replace(self, **changes) -> VLAConfig:
+        return dataclasses.replace(self, **changes)
+
+    def with_precision(self, *, dtype: str, param_dtype: str = "float32", remat: str = "none") -> VLAConfig:
+        """The same model with one compute dtype, master-weight dtype and remat policy everywhere."""
+        knobs = dict(dtype=dtype, param_dtype=param_dtype, remat=remat)
+        return self.replace(llm=self.llm.replace(**knobs), dino=self.dino.replace(**knobs), siglip=self.siglip.replace(**knobs))
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> VLAConfig:
+        unknown = set(data) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ValueError(f"VLAConfig got unknown fields {sorted(unknown)}")
+        rest = {k: v for k, v in data.items() if k not in ("llm", "dino", "siglip")}
+        return cls(llm=QwenConfig.from_dict(data["llm"]), dino=ViTConfig.from_dict(data["dino"]),
+                   siglip=ViTConfig.from_dict(data["siglip"]), **rest)
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> VLAConfig:
+        """``tiny`` (CPU tests: tiny ViTs at 28 px, tiny Qwen) or ``0.5b``/``1.5b``/``3b`` (So400m + ViT-L, 224 px)."""
+        if name == "tiny":
+            # The tiny Qwen has 512 ids; the top 256 play the action ids.
+            base = cls(QwenConfig.preset("tiny"), ViTConfig.preset("dinov2-tiny"), ViTConfig.preset("siglip-tiny"),
+                       action_begin=256)
+        elif name in ("0.5b", "1.5b", "3b"):
+            base = cls(QwenConfig.preset(name), ViTConfig.preset("dinov2-l14-reg4"), ViTConfig.preset("siglip-so400m-14"))
+        else:
+            raise ValueError(f"unknown VLA preset {name!r}; choose from ['tiny', '0.5b', '1.5b', '3b']")
+        return base.replace(**overrides)
+
+
+def insert_after_first(text: jax.Array, patches: jax.Array) -> jax.Array:
+    """``text [B, L, ...]`` and ``patches [B, P, ...]`` -> ``[B, P + L, ...]`` = text[:, :1] + patches + text[:, 1:]."""
+    return jnp.concatenate([text[:, :1], patches.astype(text.dtype), text[:, 1:]], axis=1)
+
+
+def text_valid(tokens: jax.Array, lengths: jax.Array) -> jax.Array:
+    """bool ``[B, L]``: ``t < lengths[b]``."""
+    return jnp.arange(tokens.shape[1], dtype=jnp.int32)[None, :] < lengths[:, None]
+
+
+def trainable_filter(config: VLAConfig):
+    """nnx filter of the parameters that train under ``config.freeze``."""
+    if config.freeze == "vision":
+        return nnx.All(nnx.Param, nnx.Not(nnx.PathContains("vision")))
+    return nnx.Param
+
+
+def frozen_filter(config: VLAConfig):
+    """nnx filter of the parameters held fixed under ``config.freeze`` (matches nothing for "none")."""
+    if config.freeze == "vision":
+        return nnx.All(nnx.Param, nnx.PathContains("vision"))
+    return nnx.Nothing
+
+
+class VLA(nnx.Module):
+    def __init__(self, config: VLAConfig, rngs: nnx.Rngs):
+        self.config = config
+        llm = config.llm
+        self.vision = FusedBackbone(config.dino, config.siglip, rngs=rngs)
+        self.projector = Projector(
+            config.vision_width, llm.hidden, dtype=llm.compute_dtype, param_dtype=llm.weight_dtype, rngs=rngs
+        )
+        self.llm = Qwen2(llm, rngs=rngs)
+
+    def embed_images(self, images: jax.Array) -> jax.Array:
+        """uint8 ``[B, H, W, 3]`` -> projected patches ``[B, P, llm.hidden]``."""
+        features = self.vision(images)
+        if self.config.freeze == "vision":
+            features = jax.lax.stop_gradient(features)  # no backward pass through frozen towers
+        return self.projector(features)
+
+    def prefill_embeds(self, images: jax.Array, tokens: jax.Array, lengths: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """``(embeds [B, P + L, D], valid [B, P + L])`` of the joint sequence, for ``generate``."""
+        if tokens.ndim != 2 or lengths.shape != tokens.shape[:1]:
+            raise VLAInputError(f"VLA tokens must be [B, L] and lengths [B], got {tokens.shape} and {lengths.shape}")
+        if images.shape[0] != tokens.shape[0]:
+            raise VLAInputError(f"VLA images batch {images.shape[0]} differs from tokens batch {tokens.shape[0]}")
+        embeds = insert_after_first(self.llm.embed(tokens), self.embed_images(images))
+        patches_valid = jnp.ones((tokens.shape[0], self.config.num_patches), bool)
+        valid = insert_after_first(text_valid(tokens, lengths), patches_valid)
+        return constrain(embeds, ("batch", "length", "embed")), valid
+
+    def hidden_states(self, images: jax.Array, tokens: jax.Array, lengths: jax.Array) -> jax.Array:
+        """Final-norm LLM outputs ``[B, P + L, D]`` over the joint sequence."""
+        embeds, valid = self.prefill_embeds(images, tokens, lengths)
+        hidden, _ = self.llm(embeds, positions_from_valid(valid), valid)
+        return hidden
+
+    def __call__(self, images: jax.Array, tokens: jax.Array, lengths: jax.Array) -> jax.Array:
+        """float32 logits ``[B, P + L, V]`` at every sequence position."""
+        return self.llm.logits(self.hidden_states(images, tokens, lengths))
+
+    def target_logits(self, images: jax.Array, tokens: jax.Array, lengths: jax.Array) -> jax.Array:
+        """float32 ``[B, L - 1, V]``: row ``t - 1`` predicts ``tokens[:, t]``; computed only where needed."""
+        hidden = self.hidden_states(images, tokens, lengths)
+        p, length = self.config.num_patches, tokens.shape[1]
+        return self.llm.logits(hidden[:, p : p + length - 1])
+
+
+def token_metrics(
+    logits: jax.Array, targets: jax.Array, mask: jax.Array, *, action_begin: int, num_action_tokens: int
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """Masked mean cross-entropy and greedy accuracies, split into action and motion (other) targets.
+
+    ``logits [B, T, V]``, ``targets int [B, T]``, ``mask bool [B, T]``. An accuracy over no targets is 0;
+    the target counts come back too so a caller can weight across batches.
+    """
+    mask = mask.astype(bool)
+    logp = jax.nn.log_softmax(logits.astype(jnp.float32), axis=-1)
+    nll = -jnp.take_along_axis(logp, targets[..., None].astype(jnp.int32), axis=-1)[..., 0]
+    count = jnp.sum(mask)
+    loss = jnp.sum(jnp.where(mask, nll, 0.0)) / jnp.maximum(count, 1)
+    correct = jnp.argmax(logits, axis=-1) == targets
+    is_action = (targets >= action_begin) & (targets < action_begin + num_action_tokens)
+    action, motion = mask & is_action, mask & ~is_action
+    n_action, n_motion = jnp.sum(action), jnp.sum(motion)
+    metrics = {
+        "loss": loss,
+        "motion_accuracy": jnp.sum(correct & motion) / jnp.maximum(n_motion, 1),
+        "action_accuracy": jnp.sum(correct & action) / jnp.maximum(n_action, 1),
+        "num_motion_targets": n_motion,
+        "num_action_targets": n_action,
+    }
+    return loss, metrics
+
+
+def loss_fn(model: VLA, batch) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """``(loss, metrics)`` of a ``Batch``: next-token cross-entropy on the masked-in targets only."""
+    tokens = jnp.asarray(batch.tokens)
+    lengths = jnp.asarray(batch.lengths)
+    logits = model.target_logits(jnp.asarray(batch.images), tokens, lengths)
+    mask = jnp.asarray(batch.loss_mask)[:, 1:] & text_valid(tokens, lengths)[:, 1:]
+    cfg = model.config
+    return token_metrics(
+        logits, tokens[:, 1:], mask, action_begin=cfg.action_begin, num_action_tokens=cfg.num_action_tokens
+    )
+
+
+def _architecture(cfg):
+    """A sub-config with the precision knobs neutralized: what must agree for weights to fit."""
+    return cfg.replace(dtype="float32", param_dtype="float32", remat="none")
+
+
+def load_parts(model: VLA, **parts) -> None:
+    """Put imported weights into ``model`` in place: ``llm=``, ``dino=``, ``siglip=`` each a
+    ``(config, state)`` pair as ``convert.<kind>.import_hf`` returns it. The configs must describe the
+    same architecture as the model's (precision may differ: floats are cast to the model's dtype)."""
+    for name, (cfg, state) in parts.items():
+        if name not in ("llm", "dino", "siglip"):
+            raise ValueError(f"load_parts: unknown part {name!r}; expected llm, dino or siglip")
+        want = getattr(model.config, name)
+        if _architecture(cfg) != _architecture(want):
+            raise ValueError(
+                f"load_parts: the imported {name} config {cfg} does not match the model's {want} "
+                "(for a vision tower, import with image_size= the model's image size)"
+            )
+        target = model.llm if name == "llm" else getattr(model.vision, name)
+        dtype = want.weight_dtype
+        nnx.update(target, jax.tree.map(lambda x: jnp.asarray(x, dtype), state))

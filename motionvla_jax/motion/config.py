@@ -1,0 +1,129 @@
+"""Every constant of the two labelers, in frozen dataclasses validated on construction.
+
+Durations are in seconds and become steps through the dataset's control frequency (`window_steps`), so a 5 Hz
+and a 20 Hz dataset behave the same in time. The adaptive labeler works on normalized actions (see
+`normalize.py`); its thresholds are in *normalized seconds*: moving at the dataset's q99 step for one second
+covers 1.0. The defaults come from `benchmarks/motion_quality.py` (numbers and reasons in docs/motion.md).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+Direction = Literal["forward", "backward"]
+NormalizationMode = Literal["scale", "affine"]
+
+
+def _check(cond: bool, cls: str, msg: str) -> None:
+    if not cond:
+        raise ValueError(f"{cls}: {msg}")
+
+
+def window_steps(seconds: float, fps: float) -> int:
+    """A duration as a whole number of steps at `fps`, at least one step."""
+    return max(1, half_width_steps(seconds, fps))
+
+
+def half_width_steps(seconds: float, fps: float) -> int:
+    """A duration as a whole number of steps at `fps`, rounded half up; may be 0."""
+    return int(math.floor(seconds * fps + 0.5))
+
+
+@dataclass(frozen=True)
+class AdaptiveConfig:
+    """The paper's labeler: adaptive thresholds (eq. 1) and fast/mid/slow windows (eqs. 2-5).
+
+    fast_s, mid_s, slow_s: window lengths Δt_f, Δt_m, Δt_s (s). tau_s: the threshold window τ of eq. 1 (s).
+    gripper_s: how far ahead (or back) a gripper command change is seen (s).
+    move_threshold: the predefined T of eqs. 2-5 on the position's displacement norm (normalized seconds).
+    angle_threshold: the same T for each of roll, pitch and yaw, which are detected as 1-D paths.
+    axis_thresholds: T_base_i of eq. 1 for x, y, z, roll, pitch, yaw (normalized seconds).
+    beta: β of eq. 1 (s): one unit of recent mean normalized speed |u_i| raises T_i by β.
+    axis_share: a moving axis gets its word when it carries at least this share of the displacement norm.
+    gripper_threshold: |change of the gripper command| (raw units, 1 = open) that makes a gripper word.
+    smooth_s: half-width (s) of the majority vote that smooths each pose word (x, y, z, tilt, rotate) over the
+      steps t - h .. t + h, h = round(smooth_s * fps); 0 (or h = 0) turns it off.
+    extend: a mid or slow window that fires labels every step it spans, not only its first (forward) step.
+    direction: "forward" windows start at step t (the label describes the upcoming motion); "backward" windows
+      end at step t (the paper's literal notation).
+    normalization: "scale" keeps zero at zero (x * 2 / (q99 - q01)); "affine" is the literal OpenVLA map
+      2 (x - q01) / (q99 - q01) - 1. clip: normalized values are clipped to [-clip, clip].
+    """
+
+    fast_s: float = 0.25
+    mid_s: float = 0.27
+    slow_s: float = 0.9
+    tau_s: float = 0.7
+    gripper_s: float = 0.45
+    move_threshold: float = 0.15
+    angle_threshold: float = 0.16
+    axis_thresholds: tuple[float, float, float, float, float, float] = (0.04, 0.04, 0.04, 0.01, 0.01, 0.01)
+    beta: float = 0.03
+    axis_share: float = 0.33
+    gripper_threshold: float = 0.5
+    smooth_s: float = 0.35
+    extend: bool = True
+    direction: Direction = "forward"
+    normalization: NormalizationMode = "scale"
+    clip: float = 1.0
+
+    def __post_init__(self) -> None:
+        name = type(self).__name__
+        for field in ("fast_s", "mid_s", "slow_s", "tau_s", "gripper_s"):
+            value = getattr(self, field)
+            _check(math.isfinite(value) and value > 0, name,
+                   f"{field} must be a positive number of seconds, got {value!r}")
+        _check(self.fast_s <= self.mid_s <= self.slow_s, name,
+               f"windows must satisfy fast_s <= mid_s <= slow_s, got {self.fast_s}, {self.mid_s}, {self.slow_s}")
+        _check(math.isfinite(self.move_threshold) and self.move_threshold > 0, name,
+               f"move_threshold must be > 0, got {self.move_threshold!r}")
+        _check(math.isfinite(self.angle_threshold) and self.angle_threshold > 0, name,
+               f"angle_threshold must be > 0, got {self.angle_threshold!r}")
+        _check(len(self.axis_thresholds) == 6 and all(math.isfinite(v) and v >= 0 for v in self.axis_thresholds),
+               name, f"axis_thresholds must be six numbers >= 0 (x, y, z, roll, pitch, yaw), got "
+               f"{self.axis_thresholds!r}")
+        _check(math.isfinite(self.beta) and self.beta >= 0, name, f"beta must be >= 0, got {self.beta!r}")
+        _check(0 < self.axis_share <= 1, name, f"axis_share must be in (0, 1], got {self.axis_share!r}")
+        _check(math.isfinite(self.gripper_threshold) and self.gripper_threshold > 0, name,
+               f"gripper_threshold must be > 0, got {self.gripper_threshold!r}")
+        _check(math.isfinite(self.smooth_s) and self.smooth_s >= 0, name,
+               f"smooth_s must be >= 0 seconds, got {self.smooth_s!r}")
+        _check(self.direction in ("forward", "backward"), name,
+               f"direction must be 'forward' or 'backward', got {self.direction!r}")
+        _check(self.normalization in ("scale", "affine"), name,
+               f"normalization must be 'scale' or 'affine', got {self.normalization!r}")
+        _check(math.isfinite(self.clip) and self.clip > 0, name, f"clip must be > 0, got {self.clip!r}")
+
+
+@dataclass(frozen=True)
+class FixedConfig:
+    """The ECoT-style baseline on raw (unnormalized) values; REFERENCE_ALGORITHMS.md §1.3-1.4.
+
+    threshold: θ in the input's units. lookahead: window of lookahead + 1 states (ECoT: 4 states).
+    l1_cap: the translation L1 norm is capped at l1_cap * θ. angle_divisor: angle deltas are divided by this.
+    gripper_threshold: threshold of the gripper change; None = θ, as ECoT does.
+    """
+
+    threshold: float = 0.03
+    lookahead: int = 3
+    l1_cap: float = 3.0
+    angle_divisor: float = 10.0
+    gripper_threshold: float | None = None
+
+    def __post_init__(self) -> None:
+        name = type(self).__name__
+        _check(math.isfinite(self.threshold) and self.threshold > 0, name,
+               f"threshold must be > 0, got {self.threshold!r}")
+        _check(isinstance(self.lookahead, int) and self.lookahead >= 1, name,
+               f"lookahead must be an int >= 1, got {self.lookahead!r}")
+        _check(math.isfinite(self.l1_cap) and self.l1_cap > 0, name, f"l1_cap must be > 0, got {self.l1_cap!r}")
+        _check(math.isfinite(self.angle_divisor) and self.angle_divisor > 0, name,
+               f"angle_divisor must be > 0, got {self.angle_divisor!r}")
+        _check(self.gripper_threshold is None or (math.isfinite(self.gripper_threshold) and self.gripper_threshold > 0),
+               name, f"gripper_threshold must be None or > 0, got {self.gripper_threshold!r}")
+
+    @property
+    def effective_gripper_threshold(self) -> float:
+        return self.threshold if self.gripper_threshold is None else self.gripper_threshold

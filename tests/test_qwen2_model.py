@@ -1,0 +1,185 @@
+"""Qwen2 building blocks against plain references, presets against published sizes, remat and bf16 options."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import torch
+from flax import nnx
+
+from motionvla_jax.models.layers import Embed, LayerNorm, Linear, RMSNorm, gelu_exact
+from motionvla_jax.models.qwen2 import (
+    QWEN_PRESETS,
+    Qwen2,
+    QwenConfig,
+    apply_rope,
+    count_params,
+    count_params_exact,
+    grouped_attention,
+    positions_from_valid,
+    rope_tables,
+)
+
+PUBLISHED_PARAMS = {"0.5b": 494_032_768, "1.5b": 1_543_714_304, "3b": 3_085_938_688}
+
+
+@pytest.mark.parametrize("name", sorted(PUBLISHED_PARAMS))
+def test_preset_param_count_matches_published(name):
+    assert count_params(QWEN_PRESETS[name]) == PUBLISHED_PARAMS[name]
+
+
+def test_count_by_layers_equals_a_full_abstract_build():
+    for cfg in (QWEN_PRESETS["tiny"], QwenConfig.preset("tiny", layers=5, tie_embeddings=False)):
+        assert count_params(cfg) == count_params_exact(cfg)
+
+
+def test_presets_hold_the_published_shapes():
+    assert dataclasses.astuple(QWEN_PRESETS["1.5b"])[:7] == (1536, 28, 12, 2, 128, 8960, 151936)
+    assert all(QWEN_PRESETS[n].tie_embeddings and QWEN_PRESETS[n].rope_theta == 1e6 for n in PUBLISHED_PARAMS)
+    assert QwenConfig.preset("0.5b", remat="full").remat == "full"
+
+
+@pytest.mark.parametrize(
+    "changes,msg",
+    [({"heads": 3}, "multiple of kv_heads"), ({"head_dim": 15}, "even"), ({"dtype": "int8"}, "dtype"),
+     ({"remat": "some"}, "remat"), ({"layers": 0}, "positive int"), ({"eps": 0.0}, "positive")],
+)
+def test_config_validation(changes, msg):
+    with pytest.raises(ValueError, match=msg):
+        QwenConfig.preset("tiny", **changes)
+    with pytest.raises(ValueError, match="unknown Qwen preset"):
+        QwenConfig.preset("7b")
+
+
+def _loop_attention(q, k, v, mask):
+    """Per batch row, query, head: softmax over visible keys of the shared KV head."""
+    b, length, heads, dim = q.shape
+    kv_heads = k.shape[2]
+    out = np.zeros_like(q)
+    for bi in range(b):
+        for t in range(length):
+            for h in range(heads):
+                kh = h // (heads // kv_heads)
+                scores = np.array([q[bi, t, h] @ k[bi, s, kh] / np.sqrt(dim) for s in range(k.shape[1])])
+                scores = np.where(mask[bi, t], scores, -np.inf)
+                w = np.exp(scores - scores.max())
+                w /= w.sum()
+                out[bi, t, h] = w @ v[bi, :, kh]
+    return out
+
+
+def test_grouped_attention_matches_loop_reference():
+    rng = np.random.default_rng(0)
+    q, k, v = (rng.normal(size=s).astype(np.float32) for s in [(2, 5, 6, 4), (2, 7, 3, 4), (2, 7, 3, 4)])
+    mask = rng.random((2, 5, 7)) < 0.6
+    mask[:, :, 0] = True
+    got = grouped_attention(jnp.asarray(q), jnp.asarray(k), jnp.asarray(v), jnp.asarray(mask))
+    np.testing.assert_allclose(np.asarray(got), _loop_attention(q, k, v, mask), atol=1e-5)
+
+
+def test_rope_matches_per_pair_rotation():
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(2, 3, 2, 8)).astype(np.float32)
+    positions = np.array([[0, 1, 5], [7, 2, 100]], np.int32)
+    cos, sin = rope_tables(jnp.asarray(positions), 8, 1e6)
+    got = np.asarray(apply_rope(jnp.asarray(x), cos, sin))
+    want = np.empty_like(x)
+    for b in range(2):
+        for t in range(3):
+            for i in range(4):  # dims i and i + 4 form one rotating pair (split halves)
+                angle = positions[b, t] / (1e6 ** (2 * i / 8))
+                c, s = np.cos(angle), np.sin(angle)
+                a, bb = x[b, t, :, i], x[b, t, :, i + 4]
+                want[b, t, :, i], want[b, t, :, i + 4] = a * c - bb * s, bb * c + a * s
+    np.testing.assert_allclose(got, want, atol=1e-5)
+
+
+def test_positions_from_valid_counts_real_tokens():
+    valid = jnp.array([[1, 1, 1, 0], [1, 0, 0, 0]], bool)
+    assert positions_from_valid(valid).tolist() == [[0, 1, 2, 2], [0, 0, 0, 0]]
+
+
+def test_layers_match_torch_on_the_same_weights():
+    rng = np.random.default_rng(2)
+    x = rng.normal(size=(3, 5, 16)).astype(np.float32)
+    xt = torch.from_numpy(x)
+    lin = Linear(16, 8, axes=("embed", "mlp"), rngs=nnx.Rngs(0))
+    tl = torch.nn.Linear(16, 8)
+    with torch.no_grad():
+        tl.weight.copy_(torch.from_numpy(np.array(lin.kernel[...]).T))
+        tl.bias.copy_(torch.from_numpy(rng.normal(size=8).astype(np.float32)))
+    lin.bias[...] = jnp.asarray(tl.bias.detach().numpy())
+    np.testing.assert_allclose(np.asarray(lin(jnp.asarray(x))), tl(xt).detach().numpy(), atol=1e-5)
+
+    ln = LayerNorm(16, eps=1e-6, rngs=nnx.Rngs(0))
+    ln.scale[...] = jnp.asarray(rng.normal(size=16).astype(np.float32))
+    ln.bias[...] = jnp.asarray(rng.normal(size=16).astype(np.float32))
+    tln = torch.nn.LayerNorm(16, eps=1e-6)
+    with torch.no_grad():
+        tln.weight.copy_(torch.from_numpy(np.array(ln.scale[...])))
+        tln.bias.copy_(torch.from_numpy(np.array(ln.bias[...])))
+    np.testing.assert_allclose(np.asarray(ln(jnp.asarray(x))), tln(xt).detach().numpy(), atol=1e-5)
+
+    rms = RMSNorm(16, eps=1e-6, rngs=nnx.Rngs(0))
+    rms.scale[...] = jnp.asarray(rng.normal(size=16).astype(np.float32))
+    trms = torch.nn.RMSNorm(16, eps=1e-6)
+    with torch.no_grad():
+        trms.weight.copy_(torch.from_numpy(np.array(rms.scale[...])))
+    np.testing.assert_allclose(np.asarray(rms(jnp.asarray(x))), trms(xt).detach().numpy(), atol=1e-5)
+
+    np.testing.assert_allclose(
+        np.asarray(gelu_exact(jnp.asarray(x))), torch.nn.GELU()(xt).numpy(), atol=1e-6
+    )
+    emb = Embed(10, 16, rngs=nnx.Rngs(0))
+    temb = torch.nn.Embedding(10, 16)
+    with torch.no_grad():
+        temb.weight.copy_(torch.from_numpy(np.array(emb.embedding[...])))
+    ids = np.array([[1, 9, 0]])
+    np.testing.assert_allclose(np.asarray(emb(jnp.asarray(ids))), temb(torch.from_numpy(ids)).detach().numpy())
+    np.testing.assert_allclose(
+        np.asarray(emb.attend(jnp.asarray(x))), (xt @ temb.weight.T).detach().numpy(), atol=1e-5
+    )
+
+
+def _loss_and_grads(cfg, tokens, valid):
+    graphdef, state = nnx.split(Qwen2(cfg, rngs=nnx.Rngs(0)))
+
+    def loss_fn(state):
+        m = nnx.merge(graphdef, state)
+        hidden, _ = m(m.embed(tokens), positions_from_valid(valid), valid)
+        return jnp.mean(m.logits(hidden) ** 2)
+
+    return jax.jit(jax.value_and_grad(loss_fn))(state)
+
+
+def test_remat_keeps_loss_and_grads():
+    small = dict(layers=1, vocab=64)
+    tokens = jnp.asarray(np.random.default_rng(3).integers(0, 64, (2, 8)), jnp.int32)
+    valid = jnp.ones((2, 8), bool)
+    base_loss, base_grads = _loss_and_grads(QwenConfig.preset("tiny", **small), tokens, valid)
+    for policy in ("full", "dots"):
+        loss, grads = _loss_and_grads(QwenConfig.preset("tiny", remat=policy, **small), tokens, valid)
+        np.testing.assert_allclose(float(loss), float(base_loss), rtol=1e-6)
+        for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(base_grads)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-7, rtol=1e-5)
+
+
+def test_bf16_compute_keeps_fp32_master_weights():
+    cfg = QwenConfig.preset("tiny", dtype="bfloat16")
+    model = Qwen2(cfg, rngs=nnx.Rngs(0))
+    ref = Qwen2(QwenConfig.preset("tiny"), rngs=nnx.Rngs(0))
+    assert {leaf.dtype for leaf in jax.tree.leaves(nnx.state(model, nnx.Param))} == {jnp.dtype("float32")}
+    tokens = jnp.asarray(np.random.default_rng(4).integers(0, 512, (2, 8)), jnp.int32)
+    valid = jnp.ones((2, 8), bool)
+
+    @jax.jit
+    def forward(m):
+        hidden, _ = m(m.embed(tokens), positions_from_valid(valid), valid)
+        return hidden, m.logits(hidden)
+
+    hidden, logits = forward(model)
+    assert hidden.dtype == jnp.bfloat16
+    assert logits.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(logits), np.asarray(forward(ref)[1]), atol=5e-3)
