@@ -7,6 +7,9 @@ a matmul peak measured here, and (2) greedy decode tokens/s of ``models.generate
     .venv/bin/python benchmarks/model_step.py [--hidden 512 --layers 8 --seq 512 --batch 1 --repeats 5 --threads 1]
 
 The PyTorch baseline runs at its best thread count (1 and the default are both tried unless --threads 1).
+``--threads 1`` pins the whole process (both frameworks) to one core: the steadiest comparison on a
+shared machine. Both sides do the same work: forward, mean cross-entropy over the same targets
+in float32, backward to every parameter, no optimizer; one warm-up run, then the median of ``--repeats``.
 """
 
 from __future__ import annotations
@@ -87,10 +90,14 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.threads not in (0, 1):
         parser.error("--threads must be 0 (defaults) or 1")
-    if args.threads == 1:  # must be set before jax initialises its CPU client
-        os.environ["XLA_FLAGS"] = (
-            os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-        ).strip()
+    # Idle OpenMP workers of torch otherwise busy-wait and take CPU time from the JAX runs that follow
+    # (measured: a JAX step 35% slower after one torch matmul on a pinned core); set before torch loads.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    if args.threads == 1:
+        # Pin the whole process to one core before jax and torch start their thread pools: XLA sizes its
+        # pool from the affinity mask (its thunk executor otherwise runs independent ops on a second
+        # core even with single-threaded Eigen), and torch is also set to one thread below.
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
 
     import tempfile
 
@@ -101,6 +108,9 @@ def main(argv=None) -> int:
     import torch
     import transformers
     from flax import nnx
+
+    if args.threads == 1:
+        torch.set_num_threads(1)
 
     from motionvla_jax.convert import qwen2 as cq
     from motionvla_jax.models.generate import generate
@@ -118,7 +128,8 @@ def main(argv=None) -> int:
         cfg, state = cq.import_hf(tmp)
     model = cq.build_model(cfg, state)
     print(f"device: {jax.devices()[0].device_kind} x{jax.device_count()} (no GPU in this task); {os.cpu_count()} CPUs, "
-          f"load average {os.getloadavg()[0]:.1f}; threads {'1' if args.threads else 'default'}; config hidden {cfg.hidden}, layers {cfg.layers}, heads {cfg.heads}/"
+          f"load average {os.getloadavg()[0]:.1f}; threads {'1 (pinned to one core)' if args.threads else 'default'}; "
+          f"config hidden {cfg.hidden}, layers {cfg.layers}, heads {cfg.heads}/"
           f"{cfg.kv_heads}, mlp {cfg.mlp}, vocab {cfg.vocab}; batch {args.batch} x seq {args.seq}")
 
     rng = np.random.default_rng(0)
@@ -182,6 +193,7 @@ def main(argv=None) -> int:
     same = np.asarray(run_jax_decode())[0].tolist() == run_hf_decode()[0, args.prompt :].tolist()
     print(f"decode      jax {new / jax_d:10.1f} tok/s | hf generate {new / hf_d:10.1f} tok/s ({hf_threads} threads) | "
           f"ratio {hf_d / jax_d:.2f}x (goal >= 2x); prompt {args.prompt}, {new} new tokens, same tokens: {same}")
+    print(f"load average at the end {os.getloadavg()[0]:.1f}")
     return 0
 
 

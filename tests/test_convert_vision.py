@@ -258,3 +258,15 @@ def test_imported_towers_load_into_a_vla(dino_dir, siglip_dir):
     )
     with pytest.raises(ValueError, match="import with image_size= the model's image size"):
         load_parts(vla, dino=dinov2.import_hf(dino_dir))
+
+
+def test_cli_imports_a_vision_checkpoint_at_the_model_image_size(dino_dir, tmp_path):
+    import json
+
+    from motionvla_jax.cli import main
+
+    out = tmp_path / "dino"
+    assert main(["convert", "import-hf", dino_dir, "--out", str(out), "--image-size", "42"]) == 0
+    meta = json.loads((out / "model_config.json").read_text())
+    assert meta["kind"] == "dinov2" and meta["config"]["image_size"] == 42
+    assert main(["convert", "import-hf", dino_dir, "--out", str(tmp_path / "x"), "--action-tokens", "4"]) == 2

@@ -143,7 +143,11 @@ def test_corrupt_tfrecord_is_detected(written, tmp_path):
     with pytest.raises(errors.DataError, match="crc32c") as info:
         sources.EpisodeSource(copy_dir, "train", verify_crc=True)[0]
     assert info.value.episode == 0 and info.value.file == str(copy_dir) and info.value.field == "record"
-    with pytest.raises(errors.DataError, match="cannot read record"):  # without the check the parser fails
+    # Without the check the parser must fail. One flipped byte can land in a string (the file_path holds the random
+    # tmp dir, so offsets move between runs); a run of 0xff is an invalid protobuf varint wherever it starts.
+    data[12:76] = b"\xff" * 64
+    shard.write_bytes(bytes(data))
+    with pytest.raises(errors.DataError, match="cannot read record"):
         sources.EpisodeSource(copy_dir, "train")[0]
     data[3] ^= 0xFF  # the length field: its crc catches it at index time
     shard.write_bytes(bytes(data))

@@ -15,6 +15,7 @@ from motionvla_jax.models.qwen2 import (
     Qwen2,
     QwenConfig,
     apply_rope,
+    causal_attention,
     count_params,
     count_params_exact,
     grouped_attention,
@@ -77,6 +78,23 @@ def test_grouped_attention_matches_loop_reference():
     mask[:, :, 0] = True
     got = grouped_attention(jnp.asarray(q), jnp.asarray(k), jnp.asarray(v), jnp.asarray(mask))
     np.testing.assert_allclose(np.asarray(got), _loop_attention(q, k, v, mask), atol=1e-5)
+
+
+def test_causal_attention_skipping_later_keys_matches_loop_reference():
+    # 11 queries in blocks of 4 (a short last block), right padding in row 1, one all-padding row.
+    rng = np.random.default_rng(2)
+    q, k, v = (rng.normal(size=s).astype(np.float32) for s in [(3, 11, 4, 8), (3, 11, 2, 8), (3, 11, 2, 8)])
+    valid = np.ones((3, 11), bool)
+    valid[1, 7:] = False
+    valid[2, :] = False
+    slots = np.arange(11)
+    mask = (slots[None, :] <= slots[:, None])[None] & valid[:, None, :]
+    got = np.asarray(causal_attention(jnp.asarray(q), jnp.asarray(k), jnp.asarray(v), jnp.asarray(mask), block=4))
+    full = np.asarray(grouped_attention(jnp.asarray(q), jnp.asarray(k), jnp.asarray(v), jnp.asarray(mask)))
+    np.testing.assert_allclose(got[:2], _loop_attention(q[:2], k[:2], v[:2], mask[:2]), atol=1e-5)
+    # An all-padding row sees no key; its (never read) output only has to stay finite.
+    assert np.isfinite(got[2]).all()
+    np.testing.assert_allclose(got[:2], full[:2], atol=1e-6)
 
 
 def test_rope_matches_per_pair_rotation():

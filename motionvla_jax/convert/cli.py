@@ -25,6 +25,11 @@ def register(subparsers) -> None:
     )
     imp.add_argument("--action-begin", type=int, default=151665, help="first action token id (default 151665)")
     imp.add_argument("--rows", type=int, default=None, help="qwen2 only: embedding rows after resize (default: keep)")
+    imp.add_argument(
+        "--image-size", type=int, default=None, metavar="PX",
+        help="siglip/dinov2 only: resample the position embedding once to this input size (e.g. 224 for a 518 px "
+             "DINOv2 checkpoint; default: the checkpoint's own size)",
+    )
     imp.set_defaults(func=_import_hf)
 
     ver = commands.add_parser("verify", help="compare our forward pass with transformers on random inputs")
@@ -54,7 +59,10 @@ def _import_hf(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     kind, module = _detect(args.hf_dir)
     print(f"[1/3] {args.hf_dir}: detected {kind}; reading tensors", file=sys.stderr)
-    config, state = module.import_hf(args.hf_dir)
+    if args.image_size is not None and kind == "qwen2":
+        raise ValueError(f"{args.hf_dir}: --image-size applies to siglip/dinov2 checkpoints, not {kind}")
+    options = {} if args.image_size is None else {"image_size": args.image_size}
+    config, state = module.import_hf(args.hf_dir, **options)
     print(f"[2/3] mapped every tensor ({time.perf_counter() - start:.1f}s)", file=sys.stderr)
     if args.action_tokens or args.rows is not None:
         if kind != "qwen2":

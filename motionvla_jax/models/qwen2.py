@@ -9,26 +9,22 @@ at the cache's next slots and attends to everything cached so far.
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from motionvla_jax.models.config_base import REMAT_POLICIES, PrecisionMixin, RematPolicy
 from motionvla_jax.models.kv_cache import KVCache, write
 from motionvla_jax.models.layers import Embed, Linear, RMSNorm
 from motionvla_jax.parallel.rules import constrain
 
-DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
-RematPolicy = Literal["none", "full", "dots"]
-REMAT_POLICIES = {
-    "full": None,  # save nothing, recompute the whole layer
-    "dots": jax.checkpoint_policies.dots_with_no_batch_dims_saveable,  # keep weight matmul outputs
-}
-
 
 @dataclasses.dataclass(frozen=True)
-class QwenConfig:
+class QwenConfig(PrecisionMixin):
+    PRESET_KIND: ClassVar[str] = "Qwen"
+
     hidden: int
     layers: int
     heads: int
@@ -54,38 +50,7 @@ class QwenConfig:
             raise ValueError(f"QwenConfig.head_dim={self.head_dim} must be even for RoPE")
         if not self.rope_theta > 0 or not self.eps > 0:
             raise ValueError(f"QwenConfig.rope_theta={self.rope_theta} and eps={self.eps} must be positive")
-        for name in ("dtype", "param_dtype"):
-            if getattr(self, name) not in DTYPES:
-                raise ValueError(f"QwenConfig.{name}={getattr(self, name)!r} is not one of {sorted(DTYPES)}")
-        if self.remat not in ("none", *REMAT_POLICIES):
-            raise ValueError(f"QwenConfig.remat={self.remat!r} is not one of ['none', *{sorted(REMAT_POLICIES)}]")
-
-    @property
-    def compute_dtype(self) -> jnp.dtype:
-        return DTYPES[self.dtype]
-
-    @property
-    def weight_dtype(self) -> jnp.dtype:
-        return DTYPES[self.param_dtype]
-
-    def replace(self, **changes) -> QwenConfig:
-        return dataclasses.replace(self, **changes)
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, data: dict) -> QwenConfig:
-        unknown = set(data) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise ValueError(f"QwenConfig got unknown fields {sorted(unknown)}")
-        return cls(**data)
-
-    @classmethod
-    def preset(cls, name: str, **overrides) -> QwenConfig:
-        if name not in QWEN_PRESETS:
-            raise ValueError(f"unknown Qwen preset {name!r}; choose from {sorted(QWEN_PRESETS)}")
-        return dataclasses.replace(QWEN_PRESETS[name], **overrides)
+        self.check_precision()
 
 
 # Published Qwen2.5 config.json values (all tie word embeddings, rope_theta 1e6, rms_norm_eps 1e-6).
@@ -95,6 +60,7 @@ QWEN_PRESETS: dict[str, QwenConfig] = {
     "1.5b": QwenConfig(hidden=1536, layers=28, heads=12, kv_heads=2, head_dim=128, mlp=8960),
     "3b": QwenConfig(hidden=2048, layers=36, heads=16, kv_heads=2, head_dim=128, mlp=11008),
 }
+QwenConfig._presets = QWEN_PRESETS
 
 
 def rope_tables(positions: jax.Array, head_dim: int, theta: float) -> tuple[jax.Array, jax.Array]:
@@ -130,7 +96,8 @@ def grouped_attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array)
     group = heads // kv_heads
     # Head-major layouts make both einsums plain batched matmuls over (batch, kv head), with each KV
     # head's query group folded into the row dimension: no GQA repeat and no transposes inside the dots.
-    qh = q.reshape(b, length, kv_heads, group, dim).transpose(0, 2, 3, 1, 4).reshape(b, kv_heads, group * length, dim)
+    qh = q.reshape(b, length, kv_heads, group, dim).transpose(0, 2, 3, 1, 4)
+    qh = qh.reshape(b, kv_heads, group * length, dim)
     kh, vh = k.transpose(0, 2, 1, 3), v.transpose(0, 2, 1, 3)
     scores = jnp.einsum("bkqd,bksd->bkqs", qh, kh, preferred_element_type=jnp.float32) * (dim**-0.5)
     scores = scores.reshape(b, kv_heads, group, length, -1)
@@ -139,6 +106,28 @@ def grouped_attention(q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array)
     probs = jax.nn.softmax(scores, axis=-1).astype(v.dtype).reshape(b, kv_heads, group * length, -1)
     out = jnp.einsum("bkqs,bksd->bkqd", probs, vh).reshape(b, kv_heads, group, length, dim)
     return out.transpose(0, 3, 1, 2, 4).reshape(b, length, heads, dim)
+
+
+CAUSAL_BLOCK = 64  # query rows per block when a no-cache pass skips the keys after each block
+
+
+def causal_attention(
+    q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array, block: int = CAUSAL_BLOCK
+) -> jax.Array:
+    """``grouped_attention`` for a mask that is causal from slot 0, skipping the keys no query can see.
+
+    Queries go in blocks of ``block`` rows; block ``i`` attends to keys ``[0, (i + 1) * block)`` only. Keys
+    after that are masked for every row of the block, and a masked key's weight is exactly 0, so the result
+    is the full computation's up to summation order, with about half of the score/softmax work for long inputs.
+    """
+    length = q.shape[1]
+    if length <= block:
+        return grouped_attention(q, k, v, mask)
+    outs = []
+    for lo in range(0, length, block):
+        hi = min(lo + block, length)
+        outs.append(grouped_attention(q[:, lo:hi], k[:, :hi], v[:, :hi], mask[:, lo:hi, :hi]))
+    return jnp.concatenate(outs, axis=1)
 
 
 class Attention(nnx.Module):
@@ -159,10 +148,13 @@ class Attention(nnx.Module):
         q = constrain(apply_rope(q, cos, sin), ("batch", "length", "heads", "head_dim"))
         k = constrain(apply_rope(k, cos, sin), ("batch", "length", "kv_heads", "head_dim"))
         v = constrain(v, ("batch", "length", "kv_heads", "head_dim"))
-        if cached_kv is not None:
+        if cached_kv is None:  # slots start at 0 and the mask is causal: later keys can be skipped
+            out = causal_attention(q, k, v, mask)
+        else:
             k = write(cached_kv[0], k, start)
             v = write(cached_kv[1], v, start)
-        out = grouped_attention(q, k, v, mask).reshape(b, length, cfg.heads * cfg.head_dim)
+            out = grouped_attention(q, k, v, mask)
+        out = out.reshape(b, length, cfg.heads * cfg.head_dim)
         return self.o_proj(out), (k, v)
 
 

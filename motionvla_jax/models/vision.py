@@ -14,13 +14,14 @@ CLS row of an HF DINOv2 table into the class token, which is the same function (
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from motionvla_jax.models.config_base import REMAT_POLICIES, PrecisionMixin, RematPolicy
 from motionvla_jax.models.layers import LayerNorm, Linear, gelu_exact, make_param
-from motionvla_jax.models.qwen2 import DTYPES, REMAT_POLICIES, RematPolicy
 from motionvla_jax.parallel.rules import constrain
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -34,7 +35,9 @@ class ViTInputError(ValueError):
 
 
 @dataclasses.dataclass(frozen=True)
-class ViTConfig:
+class ViTConfig(PrecisionMixin):
+    PRESET_KIND: ClassVar[str] = "ViT"
+
     image_size: int
     patch_size: int
     width: int
@@ -76,11 +79,7 @@ class ViTConfig:
             raise ValueError(f"ViTConfig.pixel_std must be positive, got {self.pixel_std}")
         if not self.eps > 0:
             raise ValueError(f"ViTConfig.eps must be positive, got {self.eps}")
-        for name in ("dtype", "param_dtype"):
-            if getattr(self, name) not in DTYPES:
-                raise ValueError(f"ViTConfig.{name}={getattr(self, name)!r} is not one of {sorted(DTYPES)}")
-        if self.remat not in ("none", *REMAT_POLICIES):
-            raise ValueError(f"ViTConfig.remat={self.remat!r} is not one of ['none', *{sorted(REMAT_POLICIES)}]")
+        self.check_precision()
 
     @property
     def grid(self) -> tuple[int, int]:
@@ -100,34 +99,10 @@ class ViTConfig:
         """Blocks up to and including the feature block."""
         return self.feature_block % self.depth + 1
 
-    @property
-    def compute_dtype(self) -> jnp.dtype:
-        return DTYPES[self.dtype]
-
-    @property
-    def weight_dtype(self) -> jnp.dtype:
-        return DTYPES[self.param_dtype]
-
-    def replace(self, **changes) -> ViTConfig:
-        return dataclasses.replace(self, **changes)
-
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
     @classmethod
-    def from_dict(cls, data: dict) -> ViTConfig:
-        """Inverse of ``to_dict`` (JSON turns the channel tuples into lists)."""
-        unknown = set(data) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise ValueError(f"ViTConfig got unknown fields {sorted(unknown)}")
-        channels = {k: tuple(data[k]) for k in ("pixel_mean", "pixel_std") if k in data}
-        return cls(**{**data, **channels})
-
-    @classmethod
-    def preset(cls, name: str, **overrides) -> ViTConfig:
-        if name not in VIT_PRESETS:
-            raise ValueError(f"unknown ViT preset {name!r}; choose from {sorted(VIT_PRESETS)}")
-        return dataclasses.replace(VIT_PRESETS[name], **overrides)
+    def _fields_from_json(cls, data: dict) -> dict:
+        """JSON turns the channel tuples into lists."""
+        return {**data, **{k: tuple(data[k]) for k in ("pixel_mean", "pixel_std") if k in data}}
 
 
 _SIGLIP = dict(class_token=False, registers=0, layer_scale=False, pixel_mean=INCEPTION_MEAN, pixel_std=INCEPTION_STD)
@@ -140,6 +115,7 @@ VIT_PRESETS: dict[str, ViTConfig] = {
     "siglip-tiny": ViTConfig(image_size=28, patch_size=7, width=40, depth=2, heads=4, mlp=72, **_SIGLIP),
     "dinov2-tiny": ViTConfig(image_size=28, patch_size=7, width=24, depth=2, heads=2, mlp=96, **_DINO),
 }
+ViTConfig._presets = VIT_PRESETS
 
 
 def normalize_pixels(images: jax.Array, mean: tuple[float, ...], std: tuple[float, ...]) -> jax.Array:

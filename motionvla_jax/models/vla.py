@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from motionvla_jax.models.config_base import ConfigMixin
 from motionvla_jax.models.fused import FusedBackbone, check_fusable
 from motionvla_jax.models.projector import Projector
 from motionvla_jax.models.qwen2 import Qwen2, QwenConfig, positions_from_valid
@@ -31,7 +32,7 @@ class VLAInputError(ValueError):
 
 
 @dataclasses.dataclass(frozen=True)
-class VLAConfig:
+class VLAConfig(ConfigMixin):
     llm: QwenConfig
     dino: ViTConfig
     siglip: ViTConfig
@@ -65,25 +66,15 @@ class VLAConfig:
     def vision_width(self) -> int:
         return self.dino.width + self.siglip.width
 
-    def replace(self, **changes) -> VLAConfig:
-        return dataclasses.replace(self, **changes)
-
     def with_precision(self, *, dtype: str, param_dtype: str = "float32", remat: str = "none") -> VLAConfig:
         """The same model with one compute dtype, master-weight dtype and remat policy everywhere."""
         knobs = dict(dtype=dtype, param_dtype=param_dtype, remat=remat)
         return self.replace(llm=self.llm.replace(**knobs), dino=self.dino.replace(**knobs), siglip=self.siglip.replace(**knobs))
 
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
-
     @classmethod
-    def from_dict(cls, data: dict) -> VLAConfig:
-        unknown = set(data) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise ValueError(f"VLAConfig got unknown fields {sorted(unknown)}")
-        rest = {k: v for k, v in data.items() if k not in ("llm", "dino", "siglip")}
-        return cls(llm=QwenConfig.from_dict(data["llm"]), dino=ViTConfig.from_dict(data["dino"]),
-                   siglip=ViTConfig.from_dict(data["siglip"]), **rest)
+    def _fields_from_json(cls, data: dict) -> dict:
+        parts = {"llm": QwenConfig, "dino": ViTConfig, "siglip": ViTConfig}
+        return {k: parts[k].from_dict(v) if k in parts and isinstance(v, dict) else v for k, v in data.items()}
 
     @classmethod
     def preset(cls, name: str, **overrides) -> VLAConfig:
