@@ -63,9 +63,17 @@ def matmul_peak_flops(size: int = 2048, repeats: int = 5) -> float:
 
 
 def train_flops_per_step(cfg, batch: int, seq: int) -> float:
-    """Analytic matmul FLOPs of forward + backward (3x forward), attention counted over the full square."""
+    """Analytic matmul FLOPs of forward + backward (3x forward) that the model really computes.
+
+    Attention scores and values are counted over the key blocks ``causal_attention`` visits: query block i of n
+    sees keys up to its end, so (n + 1) / (2 n) of the full square.
+    """
+    from motionvla_jax.models.qwen2 import CAUSAL_BLOCK  # after main() has set the thread environment
+
     d, h, k, dh, m, v = cfg.hidden, cfg.heads, cfg.kv_heads, cfg.head_dim, cfg.mlp, cfg.vocab
-    per_token_layer = 2 * (d * h * dh + 2 * d * k * dh + h * dh * d + 3 * d * m) + 4 * seq * h * dh
+    blocks = -(-seq // CAUSAL_BLOCK)
+    visited = (blocks + 1) / (2 * blocks) if blocks > 1 else 1.0
+    per_token_layer = 2 * (d * h * dh + 2 * d * k * dh + h * dh * d + 3 * d * m) + 4 * seq * h * dh * visited
     forward = batch * seq * (cfg.layers * per_token_layer + 2 * d * v)
     return 3 * forward
 
@@ -127,7 +135,7 @@ def main(argv=None) -> int:
         hf_model.save_pretrained(tmp)
         cfg, state = cq.import_hf(tmp)
     model = cq.build_model(cfg, state)
-    print(f"device: {jax.devices()[0].device_kind} x{jax.device_count()} (no GPU in this task); {os.cpu_count()} CPUs, "
+    print(f"device: {jax.devices()[0].device_kind} x{jax.device_count()} ; {os.cpu_count()} CPUs, "
           f"load average {os.getloadavg()[0]:.1f}; threads {'1 (pinned to one core)' if args.threads else 'default'}; "
           f"config hidden {cfg.hidden}, layers {cfg.layers}, heads {cfg.heads}/"
           f"{cfg.kv_heads}, mlp {cfg.mlp}, vocab {cfg.vocab}; batch {args.batch} x seq {args.seq}")

@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     ]
     for name, vectorized, reference in rows:
         fast = steps / best_time(vectorized, args.repeats)
-        slow = ref_steps / best_time(reference, 1)
+        slow = ref_steps / best_time(reference, 2)  # best of two, like the vectorized side (the first warms up)
         print(f"{name:<9} vectorized {fast / 1e6:8.2f} M steps/s   per-step reference {slow / 1e3:8.1f} k steps/s"
               f"   ratio {fast / slow:8.0f}x")
     return 0

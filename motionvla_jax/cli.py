@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError, KeyError) as err:
+    except (ValueError, FileNotFoundError, FileExistsError, KeyError) as err:
         # Bad input gets one clear line, not a traceback; the message names the file/episode/step/field.
         print(f"motionvla {args.group}: error: {err}", file=sys.stderr)
         return 2

@@ -209,5 +209,6 @@ def test_cli_import_verify_export(hf_checkpoint, tmp_path, capsys):
     assert "max abs diff" in capsys.readouterr().out
     assert main(["convert", "verify", path, "--tol", "0"]) == 1
     assert main(["convert", "export-hf", str(out), "--out", str(tmp_path / "hf")]) == 0
+    assert main(["convert", "export-hf", str(out), "--out", str(tmp_path / "hf")]) == 2  # would mix two checkpoints
     assert main(["convert", "import-hf", str(tmp_path / "missing"), "--out", str(tmp_path / "x")]) == 2
     assert main(["convert", "import-hf", path, "--out", str(out)]) == 2  # params/ exists already

@@ -4,6 +4,7 @@ bad content raises a DataError subclass naming dataset, episode, step and field.
 import copy
 import io
 import pickle
+import struct
 
 import numpy as np
 import pytest
@@ -263,3 +264,21 @@ def test_tfrecord_framing_agrees_with_grains_reader(written):
     for shard in sorted(path.glob("bridge_orig-train.tfrecord-*")):
         theirs.extend(bytes(r) for r in grain.experimental.TFRecordIterDataset(str(shard)))
     assert theirs == [ours.raw_record(i) for i in range(len(ours))]
+
+
+def test_tfrecord_records_read_from_many_threads_are_exact(tmp_path):
+    from concurrent.futures import ThreadPoolExecutor
+
+    from motionvla_jax.data.sources import TFRecordShards, masked_crc32c
+
+    payloads = [bytes([i % 251]) * (50 + 7 * i) for i in range(200)]
+    path = tmp_path / "x.tfrecord"
+    with open(path, "wb") as f:
+        for data in payloads:
+            header = struct.pack("<Q", len(data))
+            f.write(header + struct.pack("<I", masked_crc32c(header)) + data + struct.pack("<I", masked_crc32c(data)))
+    shards = TFRecordShards([path])
+    order = [i for _ in range(12) for i in range(len(payloads))]
+    with ThreadPoolExecutor(8) as pool:
+        got = list(pool.map(shards.__getitem__, order))
+    assert got == [payloads[i] for i in order]

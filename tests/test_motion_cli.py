@@ -68,6 +68,10 @@ def test_label_with_openvla_stats_and_fixed_threshold(tmp_path):
     ({"actions": np.zeros((10, 7)), "episode_ends": np.array([6, 4, 10])}, [], "episode 1, field 'episode_ends': "
      "episode ends at 4, before the previous end 6"),
     ({"actions": np.zeros((10, 7)), "episode_ends": np.array([4, 9])}, [], "the last end is 9 but 'actions' has 10"),
+    ({"actions": np.zeros((10, 7)), "episode_ends": np.array([-2, 10])}, [], "episode 0, field 'episode_ends': "
+     "episode ends at -2, before the previous end 0"),
+    ({"actions": np.zeros((10, 7)), "episode_ends": np.array([4, 10]), "instructions": np.array(["a"])}, [],
+     "in.npz, field 'instructions': 1 instructions for 2 episodes"),
     ({"actions": np.zeros((0, 7))}, [], "episode 0, field 'actions': the episode is empty"),
     ({"actions": np.zeros((10, 7))}, ["--fps", "0"], "--fps, field 'fps': the control frequency must be > 0"),
     ({"actions": np.zeros((10, 7))}, ["--fps", "-5"], "control frequency must be > 0"),

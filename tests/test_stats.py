@@ -91,6 +91,9 @@ def test_bad_episodes_raise_or_are_counted(tmp_path):
     entry = stats.dataset_statistics("bridge_orig", tmp_path, split="train", cache_dir=tmp_path,
                                      skip_bad_episodes=True, stream=io.StringIO())
     assert entry["num_skipped_episodes"] == 1 and entry["num_trajectories"] == 1
+    # The skipping run's cache must not let a later strict call pass over the bad episode.
+    with pytest.raises(EmptyEpisodeError, match="episode 0"):
+        stats.dataset_statistics("bridge_orig", tmp_path, split="train", cache_dir=tmp_path, stream=io.StringIO())
     shutil.rmtree(path)
 
 

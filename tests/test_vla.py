@@ -204,6 +204,10 @@ def test_freeze_vision_filters_and_gradients_under_bf16_compute(model):
     loss, metrics, grads = loss_and_patch_grads(vla)
     ref = float(_jit_loss(model, batch)[0])  # same init seed, fp32 compute
     assert np.isfinite(float(loss)) and abs(float(loss) - ref) < 0.05 * ref
+    # The loss of near-flat random logits is close to log(V) whatever the model does: compare the logits themselves.
+    logits = nnx.jit(lambda m: m.target_logits(batch.images, batch.tokens, batch.lengths))
+    bf16, fp32 = np.asarray(logits(vla)), np.asarray(logits(model))
+    assert np.abs(fp32).max() > 0.1 and np.abs(bf16 - fp32).max() < 0.05 * np.abs(fp32).max()
     assert metrics["action_accuracy"].dtype == jnp.float32
     vision_grads = jax.tree.leaves(nnx.state(grads, nnx.PathContains("vision")))
     projector_grads = jax.tree.leaves(nnx.state(grads, nnx.PathContains("projector")))

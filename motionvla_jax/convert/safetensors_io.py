@@ -121,6 +121,11 @@ def write_safetensors(
 
     out_dir = os.fspath(out_dir)
     os.makedirs(out_dir, exist_ok=True)
+    # Readers prefer an index over model.safetensors: a leftover checkpoint here would be read instead of this one.
+    stale = sorted(f for f in os.listdir(out_dir) if f.endswith((".safetensors", ".safetensors.index.json")))
+    if stale:
+        raise FileExistsError(f"{out_dir} already holds a checkpoint ({', '.join(stale[:3])}"
+                              f"{', ...' if len(stale) > 3 else ''}); write into an empty directory")
     metadata = dict(metadata or {"format": "pt"})
     names = list(tensors)
     shards: list[list[str]] = [[]]

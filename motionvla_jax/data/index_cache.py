@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from motionvla_jax.data import atomic
+
 CACHE_VERSION = "motionvla-index-1"
 
 
@@ -52,6 +54,6 @@ def save(path: Path | None, lengths: np.ndarray, skipped: dict[str, int], q01: n
     if path is None:
         return
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.npz")
+    tmp = atomic.temp_path(path, ".npz")
     np.savez(tmp, lengths=np.asarray(lengths, np.int32), skips=json.dumps(skipped), q01=q01, q99=q99)
-    tmp.replace(path)  # atomic: a concurrent reader sees the old file or the whole new one
+    tmp.replace(path)  # atomic: a concurrent reader sees the old file or a whole new one

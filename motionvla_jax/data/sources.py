@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import struct
+import threading
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -63,18 +64,22 @@ class TFRecordShards:
         self.index: list[tuple[int, int, int]] = []  # (file number, data offset, data length)
         for number, path in enumerate(self.paths):
             self.index.extend((number, offset, length) for offset, length in scan_tfrecord(path))
-        self._files: dict[int, Any] = {}
+        self._fds: dict[int, int] = {}
+        self._lock = threading.Lock()
 
     def __len__(self) -> int:
         return len(self.index)
 
+    def _fd(self, number: int) -> int:
+        with self._lock:  # open each file once, even when reader threads race for it
+            if number not in self._fds:
+                self._fds[number] = os.open(self.paths[number], os.O_RDONLY)
+            return self._fds[number]
+
     def __getitem__(self, i: int) -> bytes:
         number, offset, length = self.index[i]
-        handle = self._files.get(number)
-        if handle is None:
-            handle = self._files[number] = open(self.paths[number], "rb")  # noqa: SIM115 - kept open for reuse
-        handle.seek(offset)
-        data = handle.read(length + 4)
+        # pread carries its own offset: reader threads share the descriptor without a seek/read race.
+        data = os.pread(self._fd(number), length + 4, offset)
         if len(data) != length + 4:
             raise ValueError(f"{self.paths[number]}: record {i} is truncated")
         if self.verify_crc and struct.unpack("<I", data[length:])[0] != masked_crc32c(data[:length]):
@@ -86,7 +91,15 @@ class TFRecordShards:
 
     def __setstate__(self, state):
         self.__dict__.update(state)
-        self._files = {}
+        self._fds = {}
+        self._lock = threading.Lock()
+
+    def __del__(self):
+        for fd in getattr(self, "_fds", {}).values():
+            try:
+                os.close(fd)
+            except OSError:
+                pass
 
 
 def scan_tfrecord(path: str | os.PathLike) -> list[tuple[int, int]]:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from motionvla_jax.data import registry
+from motionvla_jax.data import atomic, registry
 from motionvla_jax.data.errors import DataError
 
 # EEF_POS: six normalized dims, the gripper (absolute 0/1) is not normalized.
@@ -89,8 +89,11 @@ def dataset_statistics(name: str, data_dir: str | os.PathLike, *, split: str = "
     path = source.raw.path
     target = cache_path(path, statistics_key(path, source.spec, split), cache_dir)
     if use_cache and target.is_file():
-        print(f"stats {name}: cached {target}", file=stream)
-        return json.loads(target.read_text())
+        cached = json.loads(target.read_text())
+        # A cache written by a skipping run must not hide bad episodes from a strict one: recompute (and raise).
+        if skip_bad_episodes or not cached.get("num_skipped_episodes"):
+            print(f"stats {name}: cached {target}", file=stream)
+            return cached
     progress = Progress(len(source), f"stats {name}", every_s=progress_every_s, stream=stream)
     skipped = 0
 
@@ -112,7 +115,7 @@ def dataset_statistics(name: str, data_dir: str | os.PathLike, *, split: str = "
     entry = compute_statistics(episodes())
     entry["num_skipped_episodes"] = skipped
     target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_suffix(".tmp")
+    tmp = atomic.temp_path(target)
     tmp.write_text(json.dumps(entry, indent=2))
     tmp.replace(target)  # atomic: a concurrent reader never sees half a file
     return entry

@@ -117,8 +117,10 @@ def causal_attention(
     """``grouped_attention`` for a mask that is causal from slot 0, skipping the keys no query can see.
 
     Queries go in blocks of ``block`` rows; block ``i`` attends to keys ``[0, (i + 1) * block)`` only. Keys
-    after that are masked for every row of the block, and a masked key's weight is exactly 0, so the result
-    is the full computation's up to summation order, with about half of the score/softmax work for long inputs.
+    after that are masked for every row of the block, and a masked key's weight is exactly 0, so for every row
+    with at least one visible key the result is the full computation's up to summation order, with about half
+    of the score/softmax work for long inputs. (Rows that see no key at all, i.e. padding, differ; nothing
+    reads them.)
     """
     length = q.shape[1]
     if length <= block:

@@ -47,7 +47,8 @@ def check_episode_ends(ends, total: int, source: str) -> np.ndarray:
     bad = np.flatnonzero(steps <= 0)
     if bad.size:
         i = int(bad[0])
-        what = "is empty" if steps[i] == 0 else f"ends at {arr[i]}, before the previous end {arr[i - 1]}"
+        previous = 0 if i == 0 else int(arr[i - 1])
+        what = "is empty" if steps[i] == 0 else f"ends at {arr[i]}, before the previous end {previous}"
         raise MotionInputError(f"{where(source, i, field='episode_ends')}: episode {what} "
                                "(episode_ends must be strictly increasing)")
     if arr[-1] != total:
@@ -79,6 +80,9 @@ def load_episode_file(path: str | Path) -> EpisodeFile:
             np.array([len(actions)], dtype=np.int64)
         fps = check_fps(data["fps"], source) if "fps" in data else None
         instructions = tuple(str(s) for s in data["instructions"]) if "instructions" in data else None
+        if instructions is not None and len(instructions) != len(ends):
+            raise MotionInputError(f"{where(source, field='instructions')}: {len(instructions)} instructions for "
+                                   f"{len(ends)} episodes")
     actions = actions.astype(np.float64)
     # Errors name the episode and the step inside it, not the row of the concatenated array.
     rows = np.argwhere(~np.isfinite(actions))
