@@ -263,3 +263,7 @@ def test_mismatched_inputs_are_refused(model):
         model.prefill_embeds(batch.images, batch.tokens, batch.lengths[:1])
     with pytest.raises(ValueError, match="images batch 1 differs from tokens batch 2"):
         model.prefill_embeds(batch.images[:1], batch.tokens, batch.lengths)
+    with pytest.raises(ValueError, match=r"lengths\[1\] = 0 is outside \[1, 10\]"):
+        model.prefill_embeds(batch.images, batch.tokens, np.array([10, 0], np.int32))
+    with pytest.raises(ValueError, match=r"lengths\[0\] = 11 is outside \[1, 10\]"):
+        model.prefill_embeds(batch.images, batch.tokens, np.array([11, 3], np.int32))

@@ -61,7 +61,14 @@ class _FoldSkipsIterator(grain.DatasetIterator):
     def __next__(self) -> dict[str, np.ndarray]:
         counts = np.zeros((self.num_datasets, len(skips.REASONS)), np.int32)
         while True:
-            element = next(self._parent)
+            try:
+                element = next(self._parent)
+            except StopIteration:
+                if counts.any():  # bad records after the last good one have no record to travel with: log them
+                    nonzero = {(d, skips.REASONS[r]): int(counts[d, r]) for d, r in zip(*np.nonzero(counts))}
+                    logger.warning("end of data: %d more records skipped after the last batch "
+                                   "(dataset index, reason: count): %s", int(counts.sum()), nonzero)
+                raise
             if not isinstance(element, Skipped):
                 return {**element, "skips": counts}
             counts[element.dataset_index, skips.REASON_INDEX[element.reason]] += 1

@@ -14,6 +14,7 @@ from typing import Literal
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 from motionvla_jax.models.config_base import ConfigMixin
@@ -137,6 +138,12 @@ class VLA(nnx.Module):
             raise VLAInputError(f"VLA tokens must be [B, L] and lengths [B], got {tokens.shape} and {lengths.shape}")
         if images.shape[0] != tokens.shape[0]:
             raise VLAInputError(f"VLA images batch {images.shape[0]} differs from tokens batch {tokens.shape[0]}")
+        if not isinstance(lengths, jax.core.Tracer):  # concrete lengths (eager calls) are checked; traced ones can't be
+            bad = np.flatnonzero((np.asarray(lengths) < 1) | (np.asarray(lengths) > tokens.shape[1]))
+            if bad.size:
+                row = int(bad[0])
+                raise VLAInputError(f"VLA lengths[{row}] = {int(np.asarray(lengths)[row])} is outside [1, "
+                                    f"{tokens.shape[1]}] (every row needs its first token; none can exceed L)")
         embeds = insert_after_first(self.llm.embed(tokens), self.embed_images(images))
         patches_valid = jnp.ones((tokens.shape[0], self.config.num_patches), bool)
         valid = insert_after_first(text_valid(tokens, lengths), patches_valid)
