@@ -122,3 +122,11 @@ def test_bad_arguments_are_reported(model):
         generate(model, embeds, valid, max_new_tokens=2, allowed=np.zeros(VOCAB, bool))
     with pytest.raises(GenerateInputError, match="allowed mask"):
         generate(model, embeds, valid, max_new_tokens=2, allowed=np.ones(VOCAB + 1, bool))
+    gap = np.array(valid, bool).copy()
+    gap[0, 1] = False  # a hole inside the prompt: the last-slot read would be wrong
+    with pytest.raises(GenerateInputError, match="valid row 0 is not right-padded"):
+        generate(model, embeds, gap, max_new_tokens=2)
+    empty = np.array(valid, bool).copy()
+    empty[1] = False
+    with pytest.raises(GenerateInputError, match="valid row 1"):
+        generate(model, embeds, empty, max_new_tokens=2)

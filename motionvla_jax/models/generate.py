@@ -107,6 +107,14 @@ def generate(
         raise GenerateInputError(f"max_new_tokens must be >= 1, got {max_new_tokens}")
     if embeds.ndim != 3 or valid.shape != embeds.shape[:2]:
         raise GenerateInputError(f"embeds {embeds.shape} must be [B, L, D] and valid {valid.shape} [B, L]")
+    if not isinstance(valid, jax.core.Tracer):
+        # The last prompt slot of a row is read at sum(valid) - 1: valid must be a non-empty prefix of every row.
+        rows = np.asarray(valid, bool)
+        prefix = np.arange(rows.shape[1])[None, :] < rows.sum(axis=1, keepdims=True)
+        bad = np.flatnonzero(~rows[:, 0] | np.any(rows != prefix, axis=1))
+        if bad.size:
+            raise GenerateInputError(f"valid row {int(bad[0])} is not right-padded with at least one valid slot "
+                                     f"(got {rows[int(bad[0])].astype(int).tolist()})")
     if temperature < 0:
         raise GenerateInputError(f"temperature must be >= 0, got {temperature}")
     greedy = temperature == 0.0
