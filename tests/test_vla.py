@@ -267,3 +267,33 @@ def test_mismatched_inputs_are_refused(model):
         model.prefill_embeds(batch.images, batch.tokens, np.array([10, 0], np.int32))
     with pytest.raises(ValueError, match=r"lengths\[0\] = 11 is outside \[1, 10\]"):
         model.prefill_embeds(batch.images, batch.tokens, np.array([11, 3], np.int32))
+
+
+def test_gathered_target_loss_equals_the_full_loss_and_counts_what_does_not_fit(model):
+    mask = np.zeros((2, 10), bool)
+    mask[0, [1, 2, 5, 9]] = True  # 4 targets
+    mask[1, [0, 3, 6, 8]] = True  # 0 has no predictor and 8 is past length 7: 2 targets
+    batch = _batch(seed=3, lengths=(10, 7), mask=mask)
+    tokens = np.array(batch.tokens)
+    tokens[0, 5], tokens[1, 3] = A0 + 7, A0 + 200
+    batch = dataclasses.replace(batch, tokens=tokens)
+    full_loss, full = _jit_loss(model, batch)
+    assert int(full["dropped_targets"]) == 0
+    gathered = nnx.jit(loss_fn, static_argnames="max_targets")
+    for k in (4, 6, 12):  # as many as the fullest row, more, more than L - 1 positions
+        loss, metrics = gathered(model, batch, max_targets=k)
+        np.testing.assert_allclose(float(loss), float(full_loss), rtol=1e-6, atol=1e-6)
+        assert set(metrics) == set(full)
+        for name in full:
+            np.testing.assert_allclose(float(metrics[name]), float(full[name]), rtol=1e-6, atol=1e-6, err_msg=name)
+    # 2 targets per row: row 0 loses its last two (5 and 9), row 1 keeps both; the loss is that of the kept ones
+    loss, metrics = gathered(model, batch, max_targets=2)
+    assert int(metrics["dropped_targets"]) == 2
+    assert int(metrics["num_action_targets"]) == 1 and int(metrics["num_motion_targets"]) == 3
+    kept = np.zeros((2, 10), bool)
+    kept[0, [1, 2]] = kept[1, [3, 6]] = True
+    ref_loss, ref = _jit_loss(model, dataclasses.replace(batch, loss_mask=kept))
+    np.testing.assert_allclose(float(loss), float(ref_loss), rtol=1e-6)
+    np.testing.assert_allclose(float(metrics["action_accuracy"]), float(ref["action_accuracy"]))
+    with pytest.raises(ValueError, match="max_targets must be a positive int"):
+        loss_fn(model, batch, max_targets=0)

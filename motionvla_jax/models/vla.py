@@ -159,11 +159,20 @@ class VLA(nnx.Module):
         """float32 logits ``[B, P + L, V]`` at every sequence position."""
         return self.llm.logits(self.hidden_states(images, tokens, lengths))
 
-    def target_logits(self, images: jax.Array, tokens: jax.Array, lengths: jax.Array) -> jax.Array:
-        """float32 ``[B, L - 1, V]``: row ``t - 1`` predicts ``tokens[:, t]``; computed only where needed."""
+    def target_logits(
+        self, images: jax.Array, tokens: jax.Array, lengths: jax.Array, index: jax.Array | None = None
+    ) -> jax.Array:
+        """float32 ``[B, L - 1, V]``: row ``t - 1`` predicts ``tokens[:, t]``; computed only where needed.
+
+        With ``index`` int ``[B, K]`` (values in ``[0, L - 1)``) only those rows: ``[B, K, V]``, entry ``k``
+        predicting ``tokens[b, index[b, k] + 1]``. The vocabulary projection is then paid for K rows, not L - 1.
+        """
         hidden = self.hidden_states(images, tokens, lengths)
         p, length = self.config.num_patches, tokens.shape[1]
-        return self.llm.logits(hidden[:, p : p + length - 1])
+        hidden = hidden[:, p : p + length - 1]
+        if index is not None:
+            hidden = jnp.take_along_axis(hidden, index[..., None].astype(jnp.int32), axis=1)
+        return self.llm.logits(hidden)
 
 
 def token_metrics(
@@ -193,16 +202,56 @@ def token_metrics(
     return loss, metrics
 
 
-def loss_fn(model: VLA, batch) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """``(loss, metrics)`` of a ``Batch``: next-token cross-entropy on the masked-in targets only."""
+def first_targets(mask: jax.Array, max_targets: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The first ``max_targets`` True positions of each row of ``mask [B, T]``.
+
+    Returns ``(index int32 [B, K], kept bool [B, K], dropped int32 [])``: ``index[b, k]`` is the ``k``-th
+    target of row ``b`` where ``kept[b, k]`` (filler 0 elsewhere), ``dropped`` counts targets past the first K.
+    """
+    mask = mask.astype(bool)
+    count = jnp.sum(mask, axis=1, dtype=jnp.int32)
+    # A stable sort of "not a target" brings each row's targets to the front in their original order.
+    order = jnp.argsort(~mask, axis=1, stable=True)
+    k = min(max_targets, mask.shape[1])
+    index = order[:, :k].astype(jnp.int32)
+    kept = jnp.arange(k, dtype=jnp.int32)[None, :] < count[:, None]
+    if k < max_targets:  # fewer positions than max_targets: pad to the static size asked for
+        pad = max_targets - k
+        index = jnp.pad(index, ((0, 0), (0, pad)))
+        kept = jnp.pad(kept, ((0, 0), (0, pad)))
+    dropped = jnp.sum(jnp.maximum(count - max_targets, 0), dtype=jnp.int32)
+    return jnp.where(kept, index, 0), kept, dropped
+
+
+def loss_fn(model: VLA, batch, *, max_targets: int | None = None) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """``(loss, metrics)`` of a ``Batch``: next-token cross-entropy on the masked-in targets only.
+
+    ``max_targets``: compute LLM logits only at the first ``max_targets`` targets of each row (static
+    ``[B, max_targets, V]`` instead of ``[B, L - 1, V]``; with a 151,936-id vocabulary the full logits
+    dominate memory and time). The result equals the full computation whenever no row has more targets;
+    ``metrics["dropped_targets"]`` counts the targets that did not fit (always 0 without ``max_targets``),
+    so a trainer can refuse a batch that loses targets.
+    """
+    if max_targets is not None and (isinstance(max_targets, bool) or not isinstance(max_targets, int)
+                                    or max_targets < 1):
+        raise ValueError(f"loss_fn max_targets must be a positive int or None, got {max_targets!r}")
     tokens = jnp.asarray(batch.tokens)
     lengths = jnp.asarray(batch.lengths)
-    logits = model.target_logits(jnp.asarray(batch.images), tokens, lengths)
+    images = jnp.asarray(batch.images)
     mask = jnp.asarray(batch.loss_mask)[:, 1:] & text_valid(tokens, lengths)[:, 1:]
+    targets = tokens[:, 1:]
+    dropped = jnp.zeros((), jnp.int32)
+    if max_targets is None:
+        logits = model.target_logits(images, tokens, lengths)
+    else:
+        index, mask, dropped = first_targets(mask, max_targets)
+        logits = model.target_logits(images, tokens, lengths, index)
+        targets = jnp.take_along_axis(targets, index, axis=1)
     cfg = model.config
-    return token_metrics(
-        logits, tokens[:, 1:], mask, action_begin=cfg.action_begin, num_action_tokens=cfg.num_action_tokens
+    loss, metrics = token_metrics(
+        logits, targets, mask, action_begin=cfg.action_begin, num_action_tokens=cfg.num_action_tokens
     )
+    return loss, {**metrics, "dropped_targets": dropped}
 
 
 def _architecture(cfg):
