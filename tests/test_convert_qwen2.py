@@ -169,16 +169,17 @@ def test_resize_vocab_matches_loop_reference(tied):
         params = {k: v.numpy().copy() for k, v in model.state_dict().items()}
     hf_cfg = json.loads(model.config.to_json_string())
     cfg = cq.config_from_hf(hf_cfg)
-    from motionvla_jax.convert.mapping import fill_state, import_tensors
+    from motionvla_jax.convert.mapping import fill_state, import_tensors, layer_params, stacked_params
 
     class DictReader(dict):
         def get(self, name):
             return self[name]
 
     abstract = cq.abstract_state(cfg)
-    values = import_tensors(DictReader(params), cq.weight_rules(cfg), flat_params(abstract), source="dict",
-                            ignore=[r"lm_head\.weight"] if tied else [])
-    state = fill_state(abstract, values)
+    targets = flat_params(abstract)
+    values = import_tensors(DictReader(params), cq.weight_rules(cfg), layer_params(targets, cq.STACKS),
+                            source="dict", ignore=[r"lm_head\.weight"] if tied else [])
+    state = fill_state(abstract, stacked_params(values, targets, cq.STACKS))
     init_ids = list(range(370, 380))
     new_cfg, new_state, report = cq.resize_vocab(cfg, state, rows=400, init_ids=init_ids)
     assert new_cfg.vocab == 400 and report.num_initialized == 10 + 16 and report.untied_head == (not tied)
@@ -212,3 +213,19 @@ def test_cli_import_verify_export(hf_checkpoint, tmp_path, capsys):
     assert main(["convert", "export-hf", str(out), "--out", str(tmp_path / "hf")]) == 2  # would mix two checkpoints
     assert main(["convert", "import-hf", str(tmp_path / "missing"), "--out", str(tmp_path / "x")]) == 2
     assert main(["convert", "import-hf", path, "--out", str(out)]) == 2  # params/ exists already
+
+
+def test_stacked_layers_split_into_per_layer_names_and_back():
+    import jax
+
+    from motionvla_jax.convert.mapping import layer_params, stacked_params
+
+    flat = {"layers.mlp.kernel": np.arange(24.0).reshape(3, 2, 4), "final_norm.scale": np.ones(4)}
+    per_layer = layer_params(flat, ("layers",))
+    assert sorted(per_layer) == ["final_norm.scale", "layers.0.mlp.kernel", "layers.1.mlp.kernel", "layers.2.mlp.kernel"]
+    np.testing.assert_array_equal(per_layer["layers.2.mlp.kernel"], flat["layers.mlp.kernel"][2])
+    shapes = layer_params({k: jax.ShapeDtypeStruct(v.shape, np.float32) for k, v in flat.items()}, ("layers",))
+    assert shapes["layers.1.mlp.kernel"].shape == (2, 4)
+    back = stacked_params(per_layer, flat, ("layers",))
+    assert sorted(back) == sorted(flat)
+    np.testing.assert_array_equal(back["layers.mlp.kernel"], flat["layers.mlp.kernel"])

@@ -254,7 +254,7 @@ def test_imported_towers_load_into_a_vla(dino_dir, siglip_dir):
     load_parts(vla, dino=dino, siglip=sig)
     np.testing.assert_array_equal(np.asarray(vla.vision.dino.cls_token[...]), np.asarray(dino[1]["cls_token"][...]))
     np.testing.assert_array_equal(
-        np.asarray(vla.vision.siglip.blocks[1].mlp.fc2.kernel[...]), np.asarray(sig[1]["blocks"][1]["mlp"]["fc2"]["kernel"][...])
+        np.asarray(vla.vision.siglip.blocks.mlp.fc2.kernel[1]), np.asarray(sig[1]["blocks"]["mlp"]["fc2"]["kernel"][1])
     )
     with pytest.raises(ValueError, match="import with image_size= the model's image size"):
         load_parts(vla, dino=dinov2.import_hf(dino_dir))

@@ -81,13 +81,13 @@ def tiny_case():
     "shape,names,expected",
     [
         ((2, 4), ("data", "model"), {
-            "embed_tokens.embedding": P("model"), "layers.0.attn.q_proj.kernel": P(None, "model"),
-            "layers.0.attn.q_proj.bias": P("model"), "layers.0.attn.o_proj.kernel": P("model"),
-            "layers.0.mlp.down_proj.kernel": P("model"), "final_norm.scale": P(),
+            "embed_tokens.embedding": P("model"), "layers.attn.q_proj.kernel": P(None, None, "model"),
+            "layers.attn.q_proj.bias": P(None, "model"), "layers.attn.o_proj.kernel": P(None, "model"),
+            "layers.mlp.down_proj.kernel": P(None, "model"), "final_norm.scale": P(),
         }),
         ((2, 2, 2), ("data", "fsdp", "model"), {
-            "embed_tokens.embedding": P("model", "fsdp"), "layers.1.attn.k_proj.kernel": P("fsdp", "model"),
-            "layers.1.mlp.gate_proj.kernel": P("fsdp", "model"), "layers.1.attn_norm.scale": P(),
+            "embed_tokens.embedding": P("model", "fsdp"), "layers.attn.k_proj.kernel": P(None, "fsdp", "model"),
+            "layers.mlp.gate_proj.kernel": P(None, "fsdp", "model"), "layers.attn_norm.scale": P(),
         }),
     ],
 )

@@ -201,3 +201,77 @@ def test_bf16_compute_keeps_fp32_master_weights():
     assert hidden.dtype == jnp.bfloat16
     assert logits.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(logits), np.asarray(forward(ref)[1]), atol=5e-3)
+
+
+def _unrolled(model):
+    """The same parameters run layer by layer in Python (``scan_layers=False``)."""
+    graphdef, state = nnx.split(model)
+    other = nnx.merge(graphdef, state)
+    other.cfg = model.cfg.replace(scan_layers=False)
+    return other
+
+
+def test_scanned_stack_equals_the_unrolled_layers_in_loss_grads_and_cache():
+    cfg = QwenConfig.preset("tiny", layers=3, vocab=64)
+    tokens = jnp.asarray(np.random.default_rng(5).integers(0, 64, (2, 8)), jnp.int32)
+    valid = jnp.asarray(np.arange(8)[None] < np.array([8, 5])[:, None])
+    model = Qwen2(cfg, rngs=nnx.Rngs(0))
+    assert model.layers.attn.q_proj.kernel[...].shape == (3, cfg.hidden, cfg.heads * cfg.head_dim)
+    # the layers are initialised independently, not copies of one another
+    kernels = np.asarray(model.layers.mlp.up_proj.kernel[...])
+    assert not np.allclose(kernels[0], kernels[1]) and not np.allclose(kernels[1], kernels[2])
+
+    def loss(m):
+        hidden, _ = m(m.embed(tokens), positions_from_valid(valid), valid)
+        return jnp.mean(jnp.where(valid[..., None], m.logits(hidden), 0.0) ** 2)
+
+    value_and_grad = nnx.jit(nnx.value_and_grad(loss))
+    base_loss, base_grads = value_and_grad(_unrolled(model))
+    for remat in ("none", "full", "dots"):
+        scanned = _unrolled(model)
+        scanned.cfg = cfg.replace(remat=remat)
+        got_loss, got_grads = value_and_grad(scanned)
+        np.testing.assert_allclose(float(got_loss), float(base_loss), rtol=1e-6)
+        for a, b in zip(jax.tree.leaves(nnx.state(got_grads)), jax.tree.leaves(nnx.state(base_grads)), strict=True):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-7, rtol=1e-5)
+
+    @nnx.jit
+    def cached(m):
+        """Prefill 5 slots, then 3 more in one call: the stacked [layers, ...] cache carries across calls."""
+        cache = m.init_cache(2, 8)
+        emb = m.embed(tokens)
+        positions = positions_from_valid(valid)
+        first, cache = m(emb[:, :5], positions[:, :5], valid[:, :5], cache=cache)
+        second, cache = m(emb[:, 5:], positions[:, 5:], valid[:, 5:], cache=cache)
+        return jnp.concatenate([first, second], axis=1), cache
+
+    hidden_scan, cache_scan = cached(model)
+    hidden_loop, cache_loop = cached(_unrolled(model))
+    full, _ = nnx.jit(lambda m: m(m.embed(tokens), positions_from_valid(valid), valid))(model)
+    assert cache_scan.keys.shape == (3, 2, 8, cfg.kv_heads, cfg.head_dim) and int(cache_scan.index) == 8
+    np.testing.assert_allclose(np.asarray(hidden_scan), np.asarray(hidden_loop), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(cache_scan.keys), np.asarray(cache_loop.keys), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(hidden_scan)[np.asarray(valid)], np.asarray(full)[np.asarray(valid)],
+                               atol=1e-5)
+    with pytest.raises(ValueError, match="KV cache has 2 layers, the model 3"):
+        model(model.embed(tokens), positions_from_valid(valid), valid,
+              cache=Qwen2(cfg.replace(layers=2), rngs=nnx.Rngs(0)).init_cache(2, 8))
+
+
+def test_trace_of_the_scanned_stack_does_not_grow_with_depth():
+    tokens = jnp.zeros((1, 4), jnp.int32)
+    valid = jnp.ones((1, 4), bool)
+
+    def trace_size(layers, scan):
+        cfg = QwenConfig.preset("tiny", layers=layers, vocab=64, scan_layers=scan, remat="dots")
+        graphdef, state = nnx.split(nnx.eval_shape(lambda: Qwen2(cfg, rngs=nnx.Rngs(0))))
+
+        def loss(state):
+            m = nnx.merge(graphdef, state)
+            hidden, _ = m(m.embed(tokens), positions_from_valid(valid), valid)
+            return jnp.sum(hidden)
+
+        return len(str(jax.make_jaxpr(jax.value_and_grad(loss))(state)))
+
+    assert trace_size(2, True) == trace_size(6, True)  # one traced body whatever the depth
+    assert trace_size(6, False) > 1.5 * trace_size(2, False)  # the unrolled baseline grows with it

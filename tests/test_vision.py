@@ -17,6 +17,7 @@ from motionvla_jax.models.vision import (
     normalize_pixels,
     patchify,
 )
+from motionvla_jax.models.stack import stack_size
 from motionvla_jax.parallel.rules import variable_logical_axes
 
 
@@ -82,8 +83,9 @@ def test_patchify_matches_a_per_patch_loop():
 def test_tower_output_is_patch_tokens_of_the_feature_block():
     cfg = ViTConfig.preset("dinov2-tiny")
     tower = ViT(cfg, rngs=nnx.Rngs(0))
-    assert len(tower.blocks) == cfg.depth - 1  # the last block is never built or run
-    assert len(nnx.eval_shape(lambda: ViT(cfg.replace(depth=4), rngs=nnx.Rngs(0))).blocks) == 3
+    assert stack_size(tower.blocks) == cfg.depth - 1  # the last block is never built or run
+    assert stack_size(nnx.eval_shape(lambda: ViT(cfg.replace(depth=4), rngs=nnx.Rngs(0))).blocks) == 3
+    assert tower.blocks.mlp.fc1.kernel[...].shape == (cfg.depth - 1, cfg.width, cfg.mlp)  # stacked [layers, ...]
     out = _forward(tower, _images(2, 28))
     assert out.shape == (2, cfg.num_patches, cfg.width) and out.dtype == jnp.float32
     # prefix tokens are dropped: a change to CLS/registers only shows through attention, never as rows
@@ -125,11 +127,12 @@ def test_remat_gives_the_same_loss_and_gradients():
         return nnx.value_and_grad(lambda t: jnp.mean(t(images).astype(jnp.float32) ** 2))(tower)
 
     loss, grads = nnx.jit(loss_and_grads)(filled_randomly(lambda: ViT(base, rngs=nnx.Rngs(0)), seed=3))
-    remat = filled_randomly(lambda: ViT(base.replace(remat="full"), rngs=nnx.Rngs(0)), seed=3)
-    loss_r, grads_r = nnx.jit(loss_and_grads)(remat)
-    np.testing.assert_allclose(float(loss_r), float(loss), rtol=1e-6)
-    for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(grads_r), strict=True):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
+    for changes in ({"remat": "full"}, {"scan_layers": False}):  # remat in the scanned body; the unrolled blocks
+        other = filled_randomly(lambda: ViT(base.replace(**changes), rngs=nnx.Rngs(0)), seed=3)
+        loss_r, grads_r = nnx.jit(loss_and_grads)(other)
+        np.testing.assert_allclose(float(loss_r), float(loss), rtol=1e-6)
+        for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(grads_r), strict=True):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
     # bf16 compute of the whole VLA, towers included, is checked in test_vla
 
 

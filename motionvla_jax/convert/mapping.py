@@ -7,6 +7,12 @@ Import checks the result against the model's abstract state: every HF tensor is 
 (or explicitly ignored), every parameter is filled exactly once, and shapes and dtypes agree. All
 problems are collected and raised together in one ``MappingError`` so a bad table is fixed in one go.
 The same table drives export in the reverse direction.
+
+Stacked layers: our models hold repeated layers as one module whose parameters have a leading
+``layers`` dimension (``models.stack``), e.g. ``layers.attn.q_proj.kernel [n, in, out]``. Rule tables
+still name one layer (``layers.{i}.attn.q_proj.kernel``): ``layer_params`` splits stacked arrays (or
+shapes) into those per-layer names before matching, and ``stacked_params`` joins them again, so every
+missing, unexpected or mis-shaped tensor is still reported by its layer.
 """
 
 from __future__ import annotations
@@ -89,6 +95,47 @@ def flat_params(state: Any) -> dict[str, Any]:
     from flax import nnx
 
     return {path_to_name(path): var.get_value() for path, var in nnx.to_flat_state(state)}
+
+
+def _stack_parts(name: str, stacks: Sequence[str]) -> tuple[str, str] | None:
+    """``("layers", "attn.q_proj.kernel")`` for a name under one of the stack roots ``stacks``."""
+    for root in stacks:
+        if name.startswith(root + "."):
+            return root, name[len(root) + 1 :]
+    return None
+
+
+def layer_params(flat: Mapping[str, Any], stacks: Sequence[str]) -> dict[str, Any]:
+    """``flat`` (dotted name -> array or ShapeDtypeStruct) with each parameter under a stack root in
+    ``stacks`` split along its leading dimension into ``root.{i}.rest`` entries."""
+    from jax import ShapeDtypeStruct
+
+    out: dict[str, Any] = {}
+    for name, value in flat.items():
+        parts = _stack_parts(name, stacks)
+        if parts is None:
+            out[name] = value
+            continue
+        root, rest = parts
+        for i in range(value.shape[0]):
+            if isinstance(value, ShapeDtypeStruct):
+                out[f"{root}.{i}.{rest}"] = ShapeDtypeStruct(tuple(value.shape[1:]), value.dtype)
+            else:
+                out[f"{root}.{i}.{rest}"] = value[i]
+    return out
+
+
+def stacked_params(per_layer: Mapping[str, Array], like: Mapping[str, Any], stacks: Sequence[str]) -> dict[str, Array]:
+    """The inverse of ``layer_params``: ``root.{i}.rest`` arrays joined into the names (and layer counts) of ``like``."""
+    out: dict[str, Array] = {}
+    for name, target in like.items():
+        parts = _stack_parts(name, stacks)
+        if parts is None:
+            out[name] = per_layer[name]
+        else:
+            root, rest = parts
+            out[name] = np.stack([np.asarray(per_layer[f"{root}.{i}.{rest}"]) for i in range(target.shape[0])])
+    return out
 
 
 def fill_state(abstract_state: Any, values: Mapping[str, Array]) -> Any:

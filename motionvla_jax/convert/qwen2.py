@@ -23,12 +23,15 @@ from motionvla_jax.convert.mapping import (
     fill_state,
     flat_params,
     import_tensors,
+    layer_params,
+    stacked_params,
 )
 from motionvla_jax.convert.safetensors_io import SafetensorsReader, write_safetensors
 from motionvla_jax.models.qwen2 import QwenConfig
 
 KIND = "qwen2"
 VERIFY_TOLERANCE = 1e-4
+STACKS = ("layers",)  # our stacked decoder layers: params [layers, ...], rules name one layer each
 
 
 class UnsupportedConfigError(ValueError):
@@ -111,7 +114,9 @@ def read_hf_config(hf_dir: str | os.PathLike) -> dict:
 
 
 def weight_rules(cfg: QwenConfig) -> list[Rule]:
-    """HF name <-> our dotted name, for every tensor of ``Qwen2ForCausalLM``."""
+    """HF name <-> our dotted name, for every tensor of ``Qwen2ForCausalLM``.
+
+    Layer rules name one layer (``layers.{i}....``); see ``mapping.layer_params`` for the stacked arrays."""
     layer = "model.layers.{i}."
     ours = "layers.{i}."
     rules = [
@@ -160,16 +165,17 @@ def import_hf(hf_dir: str | os.PathLike, *, dtype: str = "float32", param_dtype:
     # Tied checkpoints may still carry lm_head.weight (a copy of the embedding); it is not a parameter of ours.
     ignore = [r"lm_head\.weight"] if cfg.tie_embeddings else []
     ignore.append(r"model\.layers\.\d+\.self_attn\.rotary_emb\.inv_freq")
+    targets = flat_params(abstract)
     with SafetensorsReader(hf_dir) as reader:
-        values = import_tensors(reader, weight_rules(cfg), flat_params(abstract), source=hf_dir, ignore=ignore)
-    return cfg, fill_state(abstract, values)
+        values = import_tensors(reader, weight_rules(cfg), layer_params(targets, STACKS), source=hf_dir, ignore=ignore)
+    return cfg, fill_state(abstract, stacked_params(values, targets, STACKS))
 
 
 def export_hf(cfg: QwenConfig, state: Any, out_dir: str | os.PathLike, *, max_shard_bytes: int | None = None) -> list[str]:
     """Write ``state`` as an HF ``Qwen2ForCausalLM`` checkpoint (safetensors + config.json)."""
     out_dir = os.fspath(out_dir)
     values = {name: np.asarray(v) for name, v in flat_params(state).items()}
-    tensors = export_tensors(values, weight_rules(cfg), source="Qwen2 state")
+    tensors = export_tensors(layer_params(values, STACKS), weight_rules(cfg), source="Qwen2 state")
     files = write_safetensors(tensors, out_dir, max_shard_bytes=max_shard_bytes)
     with open(os.path.join(out_dir, "config.json"), "w") as fh:
         json.dump(config_to_hf(cfg), fh, indent=2)

@@ -20,7 +20,17 @@ from typing import Any
 
 import numpy as np
 
-from motionvla_jax.convert.mapping import IDENTITY, TRANSPOSE, Rule, Transform, fill_state, flat_params, import_tensors
+from motionvla_jax.convert.mapping import (
+    IDENTITY,
+    TRANSPOSE,
+    Rule,
+    Transform,
+    fill_state,
+    flat_params,
+    import_tensors,
+    layer_params,
+    stacked_params,
+)
 from motionvla_jax.convert.posemb import PreparedCheckpoint, resample_pos_embed, square_grid
 from motionvla_jax.convert.qwen2 import read_hf_config
 from motionvla_jax.convert.safetensors_io import SafetensorsReader
@@ -28,6 +38,7 @@ from motionvla_jax.models.vision import INCEPTION_MEAN, INCEPTION_STD, ViTConfig
 
 KIND = "siglip"
 VERIFY_TOLERANCE = 1e-4
+STACKS = ("blocks",)  # our stacked ViT blocks (both towers): params [layers, ...], rules name one block each
 _GELUS = ("gelu", "gelu_pytorch_tanh", "gelu_new", "gelu_fast")  # all read as exact erf GELU here
 
 
@@ -131,8 +142,9 @@ def import_tower(hf_dir, *, make_config, prefixes, prepare, rules, image_size, o
         prefix = checkpoint_prefix(reader.keys(), prefixes)
         replaced, skip = prepare(reader, cfg, prefix)
         view = PreparedCheckpoint(reader, replaced=replaced, skip=skip)
-        values = import_tensors(view, rules(cfg, prefix), flat_params(abstract), source=hf_dir)
-    return cfg, fill_state(abstract, values)
+        targets = flat_params(abstract)
+        values = import_tensors(view, rules(cfg, prefix), layer_params(targets, STACKS), source=hf_dir)
+    return cfg, fill_state(abstract, stacked_params(values, targets, STACKS))
 
 
 def _prepare(reader, cfg: ViTConfig, prefix: str):

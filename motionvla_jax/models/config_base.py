@@ -51,13 +51,16 @@ class ConfigMixin:
 
 
 class PrecisionMixin(ConfigMixin):
-    """Compute dtype, master-weight dtype and remat policy, as the string fields ``dtype``, ``param_dtype``, ``remat``."""
+    """Compute dtype, master-weight dtype, remat policy and layer scanning: the fields ``dtype``, ``param_dtype``,
+    ``remat`` and ``scan_layers``, which change how a model runs but not its weights."""
 
     def check_precision(self) -> None:
         name = type(self).__name__
         for field in ("dtype", "param_dtype"):
             if getattr(self, field) not in DTYPES:
                 raise ValueError(f"{name}.{field}={getattr(self, field)!r} is not one of {sorted(DTYPES)}")
+        if not isinstance(self.scan_layers, bool):
+            raise ValueError(f"{name}.scan_layers={self.scan_layers!r} must be True or False")
         if self.remat not in ("none", *REMAT_POLICIES):
             raise ValueError(f"{name}.remat={self.remat!r} is not one of ['none', *{sorted(REMAT_POLICIES)}]")
 

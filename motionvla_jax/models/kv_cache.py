@@ -3,6 +3,8 @@
 Slots are shared across the batch: step ``t`` of every row writes slot ``index + t``. Rows of different
 prompt lengths stay aligned because padding slots are marked invalid in ``valid`` and never attended;
 each row's RoPE positions come from its own count of valid tokens, not from the slot number.
+Keys and values of all layers live in one ``[layers, B, S, kv_heads, head_dim]`` array each, the layout
+the scanned decoder stack reads layer ``i`` from and writes the new slots of layer ``i`` into.
 """
 
 from __future__ import annotations
@@ -16,8 +18,8 @@ import jax.numpy as jnp
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class KVCache:
-    keys: tuple[jax.Array, ...]  # per layer [B, S, kv_heads, head_dim], RoPE already applied
-    values: tuple[jax.Array, ...]  # per layer [B, S, kv_heads, head_dim]
+    keys: jax.Array  # [layers, B, S, kv_heads, head_dim], RoPE already applied
+    values: jax.Array  # [layers, B, S, kv_heads, head_dim]
     valid: jax.Array  # bool [B, S]: slot holds a real token
     index: jax.Array  # int32 []: next slot to write
 
@@ -30,10 +32,10 @@ class KVCache:
                 f"KV cache sizes must be positive: layers={layers} batch={batch} size={size} "
                 f"kv_heads={kv_heads} head_dim={head_dim}"
             )
-        zeros = jnp.zeros((batch, size, kv_heads, head_dim), dtype)
+        zeros = jnp.zeros((layers, batch, size, kv_heads, head_dim), dtype)
         return cls(
-            keys=tuple(zeros for _ in range(layers)),
-            values=tuple(zeros for _ in range(layers)),
+            keys=zeros,
+            values=zeros,
             valid=jnp.zeros((batch, size), bool),
             index=jnp.zeros((), jnp.int32),
         )
@@ -41,6 +43,10 @@ class KVCache:
     @property
     def size(self) -> int:
         return int(self.valid.shape[1])
+
+    @property
+    def layers(self) -> int:
+        return int(self.keys.shape[0])
 
     @property
     def batch(self) -> int:

@@ -4,6 +4,11 @@ The model takes embeddings, not ids, so a VLA can prefill image patches and text
 turns ids into embeddings. ``valid`` marks real positions (right padding is allowed); attention is
 causal over slots and never looks at invalid keys. With a ``KVCache`` the call writes its keys/values
 at the cache's next slots and attends to everything cached so far.
+
+The decoder layers are one stacked module (``models.stack``): every layer parameter has a leading
+``layers`` dimension and the stack runs as one ``lax.scan`` (``scan_layers=False`` unrolls the same
+parameters in Python, the baseline of ``benchmarks/model_compile.py``). The cache holds ``[layers, ...]``
+arrays to match.
 """
 
 from __future__ import annotations
@@ -15,9 +20,10 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from motionvla_jax.models.config_base import REMAT_POLICIES, PrecisionMixin, RematPolicy
+from motionvla_jax.models.config_base import PrecisionMixin, RematPolicy
 from motionvla_jax.models.kv_cache import KVCache, write
 from motionvla_jax.models.layers import Embed, Linear, RMSNorm
+from motionvla_jax.models.stack import run_stack, stacked
 from motionvla_jax.parallel.rules import constrain
 
 
@@ -38,6 +44,7 @@ class QwenConfig(PrecisionMixin):
     dtype: str = "float32"  # compute dtype
     param_dtype: str = "float32"  # master weights
     remat: RematPolicy = "none"
+    scan_layers: bool = True  # one lax.scan over the stacked layers; False: the same params, unrolled
 
     def __post_init__(self):
         for name in ("hidden", "layers", "heads", "kv_heads", "head_dim", "mlp", "vocab"):
@@ -142,6 +149,10 @@ class Attention(nnx.Module):
         self.o_proj = Linear(cfg.heads * cfg.head_dim, cfg.hidden, axes=("heads", "embed"), use_bias=False, **common)
 
     def __call__(self, x, cos, sin, mask, cached_kv, start):
+        """``(output, (k, v))``: ``k``/``v`` are this call's new keys/values (RoPE applied), ``[B, L, K, Dh]``.
+
+        ``cached_kv`` is this layer's ``(keys, values)`` cache ``[B, S, K, Dh]``; the new ones are attended at
+        slots ``start...`` without being written back (the caller stores them)."""
         cfg = self.cfg
         b, length, _ = x.shape
         q = self.q_proj(x).reshape(b, length, cfg.heads, cfg.head_dim)
@@ -153,9 +164,7 @@ class Attention(nnx.Module):
         if cached_kv is None:  # slots start at 0 and the mask is causal: later keys can be skipped
             out = causal_attention(q, k, v, mask)
         else:
-            k = write(cached_kv[0], k, start)
-            v = write(cached_kv[1], v, start)
-            out = grouped_attention(q, k, v, mask)
+            out = grouped_attention(q, write(cached_kv[0], k, start), write(cached_kv[1], v, start), mask)
         out = out.reshape(b, length, cfg.heads * cfg.head_dim)
         return self.o_proj(out), (k, v)
 
@@ -189,10 +198,6 @@ class DecoderLayer(nnx.Module):
         return x, kv
 
 
-def _run_layer(layer: DecoderLayer, x, cos, sin, mask, cached_kv, start):
-    return layer(x, cos, sin, mask, cached_kv, start)
-
-
 class Qwen2(nnx.Module):
     """The decoder stack. ``__call__(embeds, positions, valid, cache=None) -> (hidden, cache)``."""
 
@@ -202,7 +207,7 @@ class Qwen2(nnx.Module):
             cfg.vocab, cfg.hidden, axes=("vocab", "embed"), dtype=cfg.compute_dtype, param_dtype=cfg.weight_dtype,
             rngs=rngs,
         )
-        self.layers = nnx.List([DecoderLayer(cfg, rngs=rngs) for _ in range(cfg.layers)])
+        self.layers = stacked(lambda r: DecoderLayer(cfg, rngs=r), cfg.layers, rngs)  # params [layers, ...]
         self.final_norm = RMSNorm(
             cfg.hidden, eps=cfg.eps, dtype=cfg.compute_dtype, param_dtype=cfg.weight_dtype, rngs=rngs
         )
@@ -242,6 +247,8 @@ class Qwen2(nnx.Module):
             start = jnp.zeros((), jnp.int32)
             key_valid = valid
         else:
+            if cache.layers != cfg.layers:
+                raise ValueError(f"KV cache has {cache.layers} layers, the model {cfg.layers}")
             if cache.batch != embeds.shape[0]:
                 raise ValueError(f"KV cache batch {cache.batch} differs from input batch {embeds.shape[0]}")
             if length > cache.size:
@@ -250,21 +257,30 @@ class Qwen2(nnx.Module):
             key_valid = write(cache.valid, valid, start)
         mask = attention_mask(start + jnp.arange(length, dtype=jnp.int32), key_valid)
         cos, sin = rope_tables(positions, cfg.head_dim, cfg.rope_theta)
-        run = _run_layer
-        if cfg.remat != "none":
-            run = nnx.remat(_run_layer, policy=REMAT_POLICIES[cfg.remat], prevent_cse=True)
         x = constrain(embeds.astype(cfg.compute_dtype), ("batch", "length", "embed"))
-        new_keys, new_values = [], []
-        for i, layer in enumerate(self.layers):
-            cached_kv = None if cache is None else (cache.keys[i], cache.values[i])
-            x, (k, v) = run(layer, x, cos, sin, mask, cached_kv, start)
-            new_keys.append(k)
-            new_values.append(v)
-        hidden = self.final_norm(x)
+        run = dict(remat=cfg.remat, scan=cfg.scan_layers)
         if cache is None:
-            return hidden, None
-        new_cache = KVCache(keys=tuple(new_keys), values=tuple(new_values), valid=key_valid, index=start + length)
-        return hidden, new_cache
+
+            def body(layer, x, _):
+                return layer(x, cos, sin, mask, None, start)[0], None
+
+            x, _ = run_stack(self.layers, body, x, **run)
+            return self.final_norm(x), None
+
+        def cached_body(layer, carry, i):
+            x, keys, values = carry
+            layer_kv = (jax.lax.dynamic_index_in_dim(keys, i, keepdims=False),
+                        jax.lax.dynamic_index_in_dim(values, i, keepdims=False))
+            x, (k, v) = layer(x, cos, sin, mask, layer_kv, start)
+            at = (i, jnp.zeros((), jnp.int32), start, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32))
+            keys = jax.lax.dynamic_update_slice(keys, k[None].astype(keys.dtype), at)
+            values = jax.lax.dynamic_update_slice(values, v[None].astype(values.dtype), at)
+            return (x, keys, values), None
+
+        layer_index = jnp.arange(cfg.layers, dtype=jnp.int32)
+        (x, keys, values), _ = run_stack(self.layers, cached_body, (x, cache.keys, cache.values), layer_index, **run)
+        new_cache = KVCache(keys=keys, values=values, valid=key_valid, index=start + length)
+        return self.final_norm(x), new_cache
 
     def logits(self, hidden: jax.Array) -> jax.Array:
         """float32 ``[B, L, vocab]`` through the tied embedding or the separate ``lm_head``."""

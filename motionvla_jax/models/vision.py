@@ -9,6 +9,8 @@ feature block and the final norm are never built: nothing reads them.
 Position embeddings follow timm's ``no_embed_class`` layout: one learned row per patch, added to the
 patch tokens only; CLS and registers are prepended afterwards and carry none. The importer folds the
 CLS row of an HF DINOv2 table into the class token, which is the same function (see convert.dinov2).
+
+The blocks are one stacked module (``models.stack``, params ``[layers, ...]``) run by ``lax.scan``.
 """
 
 from __future__ import annotations
@@ -20,8 +22,9 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from motionvla_jax.models.config_base import REMAT_POLICIES, PrecisionMixin, RematPolicy
+from motionvla_jax.models.config_base import PrecisionMixin, RematPolicy
 from motionvla_jax.models.layers import LayerNorm, Linear, gelu_exact, make_param
+from motionvla_jax.models.stack import run_stack, stacked
 from motionvla_jax.parallel.rules import constrain
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -55,6 +58,7 @@ class ViTConfig(PrecisionMixin):
     dtype: str = "float32"  # compute dtype
     param_dtype: str = "float32"  # master weights
     remat: RematPolicy = "none"
+    scan_layers: bool = True  # one lax.scan over the stacked blocks; False: the same params, unrolled
 
     def __post_init__(self):
         for name in ("image_size", "patch_size", "width", "depth", "heads", "mlp"):
@@ -197,10 +201,6 @@ class Block(nnx.Module):
         return constrain(x + (h if self.ls2 is None else self.ls2(h)), ("batch", "length", "embed"))
 
 
-def _run_block(block: Block, x: jax.Array) -> jax.Array:
-    return block(x)
-
-
 class ViT(nnx.Module):
     """uint8 ``[B, H, W, 3]`` -> patch features ``[B, num_patches, width]`` of the feature block."""
 
@@ -221,7 +221,7 @@ class ViT(nnx.Module):
             if cfg.registers
             else None
         )
-        self.blocks = nnx.List([Block(cfg, rngs=rngs) for _ in range(cfg.blocks_built)])
+        self.blocks = stacked(lambda r: Block(cfg, rngs=r), cfg.blocks_built, rngs)  # params [layers, ...]
 
     def check_images(self, images: jax.Array) -> None:
         cfg = self.cfg
@@ -243,11 +243,9 @@ class ViT(nnx.Module):
             tokens = jnp.concatenate(prefix, axis=0).astype(x.dtype)
             x = jnp.concatenate([jnp.broadcast_to(tokens, (b, *tokens.shape)), x], axis=1)
         x = constrain(x, ("batch", "length", "embed"))
-        run = _run_block
-        if cfg.remat != "none":
-            run = nnx.remat(_run_block, policy=REMAT_POLICIES[cfg.remat], prevent_cse=True)
-        for block in self.blocks:
-            x = run(block, x)
+        x, _ = run_stack(
+            self.blocks, lambda block, x, _: (block(x), None), x, remat=cfg.remat, scan=cfg.scan_layers
+        )
         return x[:, cfg.num_prefix :]
 
 

@@ -67,9 +67,11 @@ class VLAConfig(ConfigMixin):
     def vision_width(self) -> int:
         return self.dino.width + self.siglip.width
 
-    def with_precision(self, *, dtype: str, param_dtype: str = "float32", remat: str = "none") -> VLAConfig:
-        """The same model with one compute dtype, master-weight dtype and remat policy everywhere."""
-        knobs = dict(dtype=dtype, param_dtype=param_dtype, remat=remat)
+    def with_precision(
+        self, *, dtype: str, param_dtype: str = "float32", remat: str = "none", scan_layers: bool = True
+    ) -> VLAConfig:
+        """The same model with one compute dtype, master-weight dtype, remat policy and layer scanning everywhere."""
+        knobs = dict(dtype=dtype, param_dtype=param_dtype, remat=remat, scan_layers=scan_layers)
         return self.replace(llm=self.llm.replace(**knobs), dino=self.dino.replace(**knobs), siglip=self.siglip.replace(**knobs))
 
     @classmethod
@@ -255,8 +257,8 @@ def loss_fn(model: VLA, batch, *, max_targets: int | None = None) -> tuple[jax.A
 
 
 def _architecture(cfg):
-    """A sub-config with the precision knobs neutralized: what must agree for weights to fit."""
-    return cfg.replace(dtype="float32", param_dtype="float32", remat="none")
+    """A sub-config with the run-time knobs (precision, remat, scanning) neutralized: what must agree for weights to fit."""
+    return cfg.replace(dtype="float32", param_dtype="float32", remat="none", scan_layers=True)
 
 
 def load_parts(model: VLA, **parts) -> None:
