@@ -84,7 +84,12 @@ def main(argv=None) -> int:
     parser.add_argument("--batches", type=int, default=20, help="timed batches per configuration")
     parser.add_argument("--workers", default="0,1,2", help="worker counts to measure")
     parser.add_argument("--read-threads", type=int, default=1)
+    parser.add_argument("--crc", action="store_true",
+                        help="instead: the cost of verifying TFRecord crc32c on every read (TFRecord fixtures, "
+                             "records read and the 0-worker pipeline, with and without the check, in one run)")
     args = parser.parse_args(argv)
+    if args.crc:
+        return crc_cost(args)
 
     import logging
 
@@ -122,6 +127,62 @@ def main(argv=None) -> int:
               f"{rate / plain:>10.2f}{startup:>11.1f}")
     best = max([plain_cpu] + [c for *_, c in results if c is not None])
     print(f"goal >= 200 samples/s per core: {best:.0f} per CPU-second -> {'met' if best >= 200 else 'NOT met'}")
+    return 0
+
+
+def crc_cost(args) -> int:
+    """Records/s of the TFRecord reader and samples/s of the pipeline (0 workers) with and without the crc32c
+    check of every record, measured alternately in the same run."""
+    import logging
+
+    logging.basicConfig(level=logging.WARNING)
+    from motionvla_jax.data import fixtures, pipeline
+    from motionvla_jax.data.sources import StandardSource
+
+    names = DATASETS
+    with tempfile.TemporaryDirectory(prefix="motionvla_bench_crc_") as data_dir:
+        for i, name in enumerate(names):
+            fixtures.write_fixture(name, data_dir, num_episodes=args.episodes, seed=i, num_steps=args.steps,
+                                   file_format="tfrecord")
+        read = {True: [], False: []}
+        megabytes = 0.0
+        for repeat in range(5):
+            for verify in (True, False):
+                count, size, start = 0, 0, time.perf_counter()
+                for name in names:
+                    source = StandardSource(name, data_dir, "train", verify_crc=verify).raw
+                    for part in source._parts:
+                        for i in range(len(part)):
+                            size += len(part[i])
+                            count += 1
+                read[verify].append(count / (time.perf_counter() - start))
+                megabytes = size / 2**20
+        config = pipeline.PipelineConfig(datasets=names, data_dir=data_dir, stage="finetune", batch_size=args.batch,
+                                         seq_len=128, augment=True, read_threads=args.read_threads,
+                                         log_every_s=3600.0)
+        rates = {True: [], False: []}
+        for repeat in range(2):
+            for verify in (True, False):
+                sources = {name: StandardSource(name, data_dir, "train", verify_crc=verify) for name in names}
+                pipe = pipeline.build_pipeline(config, sources=sources)
+                it = iter(pipe)
+                next(it)
+                start = time.perf_counter()
+                for _ in range(args.batches):
+                    next(it)
+                rates[verify].append(args.batches * args.batch / (time.perf_counter() - start))
+                it.close()
+                print(f"  pipeline crc={'on' if verify else 'off'} run {repeat + 1}: {rates[verify][-1]:.1f} "
+                      "samples/s", file=sys.stderr)
+    best = {k: max(v) for k, v in read.items()}
+    print(f"\nTFRecord crc32c cost, {len(names)} datasets x {args.episodes} episodes x {args.steps} steps "
+          f"({megabytes:.1f} MiB of records per pass), best of 5 alternating passes")
+    print(f"record reads: verify on {best[True]:.0f} records/s, off {best[False]:.0f} records/s "
+          f"({100 * (1 - best[True] / best[False]):.1f}% slower with the check)")
+    pipe_best = {k: max(v) for k, v in rates.items()}
+    print(f"pipeline, 0 workers, batch {args.batch}: verify on {pipe_best[True]:.1f} samples/s, off "
+          f"{pipe_best[False]:.1f} samples/s (ratio {pipe_best[True] / pipe_best[False]:.3f}); goal >= 200 "
+          f"samples/s per core: {'met' if pipe_best[True] >= 200 else 'NOT met'} with the check")
     return 0
 
 

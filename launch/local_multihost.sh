@@ -5,7 +5,8 @@
 #
 #   launch/local_multihost.sh N [--devices-per-process D] [--port P] -- python -m your.module args...
 #
-# Each process's output is prefixed with [i]; the script exits non-zero if any process fails.
+# Each process's output is prefixed with [i]. When one process exits non-zero the others are stopped at once and
+# the script exits with that status.
 set -euo pipefail
 
 usage() { echo "usage: $0 N [--devices-per-process D] [--port P] -- command..." >&2; exit 2; }
@@ -27,7 +28,14 @@ if [ -z "$port" ]; then
   port=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
 fi
 
+# Each process runs in its own process group (job control), so stopping one stops its command and its output
+# filter together.
+set -m
 pids=()
+stop_all() {
+  for pid in "${pids[@]}"; do kill -TERM -- "-$pid" 2>/dev/null || true; done
+}
+trap 'stop_all; exit 130' INT TERM
 for ((i = 0; i < num; i++)); do
   (
     export MOTIONVLA_COORDINATOR="127.0.0.1:$port" MOTIONVLA_NUM_PROCESSES="$num" MOTIONVLA_PROCESS_ID="$i"
@@ -39,8 +47,16 @@ for ((i = 0; i < num; i++)); do
   ) &
   pids+=($!)
 done
+set +m  # the process groups stay; no job-status chatter when the others are stopped
+# Fail fast: the first process that exits non-zero stops the others (they would otherwise wait for it in
+# jax.distributed.initialize or in a collective until a long timeout).
 status=0
-for pid in "${pids[@]}"; do
-  wait "$pid" || status=1
+for ((left = num; left > 0; left--)); do
+  if wait -n; then rc=0; else rc=$?; fi
+  if [ "$rc" -ne 0 ] && [ "$status" -eq 0 ]; then
+    status=$rc
+    echo "local_multihost: a process exited with status $rc; stopping the others" >&2
+    stop_all
+  fi
 done
 exit "$status"

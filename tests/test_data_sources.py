@@ -51,12 +51,15 @@ def test_fixture_standardizes_to_its_latent_truth(written, name):
         assert episode.fps == registry.get(name).fps
         np.testing.assert_array_equal(episode.actions[:, 6], latent.open[keep])
         np.testing.assert_allclose(episode.actions[:, :3], latent.dpos[keep], atol=1e-5)
-        if name == "jaco_play":
+        if name in ("jaco_play", "metaworld_v3"):  # no rotation action
             np.testing.assert_array_equal(episode.actions[:, 3:6], 0.0)
         else:
             np.testing.assert_allclose(episode.actions[:, 3:6], latent.drot[keep], atol=1e-4)
         np.testing.assert_allclose(episode.states[:, :3], latent.pos[keep], atol=1e-5)
-        np.testing.assert_allclose(episode.states[:, 3:6], latent.euler[keep], atol=1e-4)
+        if name == "metaworld_v3":  # the hand cannot rotate: orientation wobble is not kept
+            np.testing.assert_array_equal(episode.states[:, 3:6], 0.0)
+        else:
+            np.testing.assert_allclose(episode.states[:, 3:6], latent.euler[keep], atol=1e-4)
         assert len(episode.images) == len(episode) and all(isinstance(b, bytes) for b in episode.images)
         decoded = episode.decode_images()
         h, w = fixture_shape(name)
@@ -143,13 +146,13 @@ def test_corrupt_tfrecord_is_detected(written, tmp_path):
     shard.write_bytes(bytes(data))
     with pytest.raises(errors.DataError, match="crc32c") as info:
         sources.EpisodeSource(copy_dir, "train", verify_crc=True)[0]
-    assert info.value.episode == 0 and info.value.file == str(copy_dir) and info.value.field == "record"
+    assert info.value.episode == 0 and info.value.file == str(shard) and info.value.field == "record"
     # Without the check the parser must fail. One flipped byte can land in a string (the file_path holds the random
     # tmp dir, so offsets move between runs); a run of 0xff is an invalid protobuf varint wherever it starts.
     data[12:76] = b"\xff" * 64
     shard.write_bytes(bytes(data))
     with pytest.raises(errors.DataError, match="cannot read record"):
-        sources.EpisodeSource(copy_dir, "train")[0]
+        sources.EpisodeSource(copy_dir, "train", verify_crc=False)[0]
     data[3] ^= 0xFF  # the length field: its crc catches it at index time
     shard.write_bytes(bytes(data))
     with pytest.raises(ValueError, match="bad length crc"):

@@ -118,10 +118,11 @@ def test_strict_mode_raises_on_an_undecodable_image_at_load_time(data_dir):
 
 def test_a_prompt_longer_than_seq_len_is_skipped_or_raised(data_dir):
     config = _config(data_dir, datasets=(NAME,), seq_len=40, shuffle=False, num_epochs=None)
-    with pytest.raises(ValueError, match="1000 records in a row were bad data"):
+    with pytest.raises(ValueError, match=r"1000 records in a row had a prompt longer than seq_len: .*field 'tokens': "
+                                         r"the prompt needs \d+ tokens, seq_len is 40; raise seq_len"):
         next(iter(pipeline.build_pipeline(config, sources={NAME: OnlyImageBroken(data_dir)})))
     strict = _config(data_dir, datasets=(NAME,), seq_len=40, strict=True, shuffle=False)
-    with pytest.raises(errors.DataError, match=r"episode 0, step 0, field 'tokens'.*seq_len=40"):
+    with pytest.raises(errors.DataError, match=r"episode 0, step 0, field 'tokens'.*seq_len is 40"):
         next(iter(pipeline.build_pipeline(strict, sources={NAME: OnlyImageBroken(data_dir)})))
 
 

@@ -38,7 +38,10 @@ def kind_module(kind: str):
 
 
 def detect_kind(hf_config: dict, *, source: str = "config.json") -> str:
-    """The kind whose module ``matches`` the config; modules not yet available are skipped."""
+    """The kind whose module ``matches`` the config; modules not yet available are skipped. A config that a
+    module knows and refuses (its ``refusal(config)``) is refused with that module's reason."""
+    if not isinstance(hf_config, dict):
+        raise UnknownCheckpointKindError(f"{source}: expected a JSON object, got {type(hf_config).__name__}")
     for kind, module_name in KIND_MODULES.items():
         try:
             module = importlib.import_module(module_name)
@@ -48,6 +51,9 @@ def detect_kind(hf_config: dict, *, source: str = "config.json") -> str:
             raise
         if module.matches(hf_config):
             return kind
+        reason = getattr(module, "refusal", lambda _: None)(hf_config)
+        if reason:
+            raise UnknownCheckpointKindError(f"{source}: {reason}")
     raise UnknownCheckpointKindError(
         f"{source}: model_type {hf_config.get('model_type')!r} / architectures {hf_config.get('architectures')} "
         f"matches none of {sorted(KIND_MODULES)}"
@@ -59,16 +65,29 @@ def save_converted(out_dir: str | os.PathLike, kind: str, config: Any, state: An
     import orbax.checkpoint as ocp
     from flax import nnx
 
+    from motionvla_jax import atomic
+
     out_dir = os.path.abspath(os.fspath(out_dir))
-    os.makedirs(out_dir, exist_ok=True)
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise atomic.OutputError(f"cannot write {out_dir}: it exists and is not a directory")
+    try:
+        os.makedirs(out_dir, exist_ok=True)
+    except OSError as err:
+        raise atomic.output_error(out_dir, err) from None
     params_dir = os.path.join(out_dir, PARAMS_DIR)
+    config_path = os.path.join(out_dir, CONFIG_FILE)
     if os.path.exists(params_dir):
-        raise OutputExistsError(f"{params_dir} already exists; choose an empty --out directory")
+        if os.path.exists(config_path):
+            raise OutputExistsError(f"{params_dir} already exists; choose an empty --out directory")
+        # model_config.json is written last: params without it are what an interrupted import left. Replace them.
+        import shutil
+
+        shutil.rmtree(params_dir)
     checkpointer = ocp.StandardCheckpointer()
     checkpointer.save(params_dir, nnx.to_pure_dict(state))
     checkpointer.wait_until_finished()
-    with open(os.path.join(out_dir, CONFIG_FILE), "w") as fh:
-        json.dump({"kind": kind, "source": source, "config": dataclasses.asdict(config)}, fh, indent=2)
+    atomic.write_text(config_path, json.dumps({"kind": kind, "source": source,
+                                               "config": dataclasses.asdict(config)}, indent=2))
     return out_dir
 
 

@@ -38,6 +38,15 @@ def matches(cfg: dict) -> bool:
     return cfg.get("model_type") == "dinov2_with_registers"
 
 
+def refusal(cfg: dict) -> str | None:
+    """Why a config close to ours is not supported (for the error of ``convert.detect_kind``), or None."""
+    if cfg.get("model_type") == "dinov2" or "Dinov2Model" in (cfg.get("architectures") or []):
+        return ("a plain DINOv2 (Dinov2Model, model_type 'dinov2') is not supported: only DINOv2 with registers "
+                "(Dinov2WithRegistersModel, model_type 'dinov2_with_registers', e.g. "
+                "facebook/dinov2-with-registers-large), which is what the VLA's vision tower uses")
+    return None
+
+
 def config_from_hf(cfg: dict, *, source: str = "config.json", image_size: int | None = None, **overrides) -> ViTConfig:
     """Our ``ViTConfig`` for ``cfg``; ``image_size`` defaults to the checkpoint's (518 for real ones)."""
     if not matches(cfg):

@@ -12,6 +12,9 @@ from collections.abc import Iterator, Mapping
 
 import numpy as np
 
+from motionvla_jax import atomic
+
+
 SINGLE_FILE = "model.safetensors"
 INDEX_FILE = "model.safetensors.index.json"
 
@@ -34,29 +37,42 @@ class SafetensorsReader:
         index_path = os.path.join(self.hf_dir, INDEX_FILE)
         single_path = os.path.join(self.hf_dir, SINGLE_FILE)
         if os.path.exists(index_path):
-            with open(index_path) as fh:
-                try:
-                    weight_map = json.load(fh)["weight_map"]
-                except (json.JSONDecodeError, KeyError) as err:
-                    raise CheckpointFormatError(f"{index_path}: not a safetensors index ({err})") from None
-            for name, file in sorted(set(weight_map.items())):
+            file_of = self._read_index(index_path)
+            for name, file in sorted(file_of.items()):
                 if not os.path.exists(os.path.join(self.hf_dir, file)):
                     raise FileNotFoundError(f"{index_path}: tensor {name!r} lives in {file}, which is missing")
-            file_of = dict(weight_map)
             self._check_index_matches_files(index_path, file_of)
             return file_of
         if os.path.exists(single_path):
-            from safetensors import safe_open
-
-            with safe_open(single_path, framework="numpy") as fh:
+            with _open(single_path) as fh:
                 return {name: SINGLE_FILE for name in fh.keys()}
         raise FileNotFoundError(f"{self.hf_dir}: neither {SINGLE_FILE} nor {INDEX_FILE} found")
 
-    def _check_index_matches_files(self, index_path: str, file_of: dict[str, str]) -> None:
-        from safetensors import safe_open
+    def _read_index(self, index_path: str) -> dict[str, str]:
+        """The index's ``weight_map`` {tensor: shard file}, each shard a plain file name inside ``hf_dir``."""
+        try:
+            with open(index_path, encoding="utf-8") as fh:
+                index = json.load(fh)
+        except (UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise CheckpointFormatError(f"{index_path}: not a safetensors index ({err})") from None
+        weight_map = index.get("weight_map") if isinstance(index, dict) else None
+        if not isinstance(weight_map, dict):
+            raise CheckpointFormatError(f"{index_path}: 'weight_map' must be an object {{tensor name: shard file}}, "
+                                        f"got {type(weight_map).__name__}")
+        root = os.path.realpath(self.hf_dir)
+        for name, file in weight_map.items():
+            if not isinstance(file, str) or not file:
+                raise CheckpointFormatError(f"{index_path}: tensor {name!r}: shard must be a file name, got {file!r}")
+            # A shard outside the checkpoint directory (../x, /abs/x, or a symlink out) is refused, never read.
+            target = os.path.realpath(os.path.join(root, file))
+            if os.path.isabs(file) or os.path.commonpath([root, target]) != root:
+                raise CheckpointFormatError(f"{index_path}: tensor {name!r}: shard {file!r} lies outside the "
+                                            f"checkpoint directory {self.hf_dir}")
+        return dict(weight_map)
 
+    def _check_index_matches_files(self, index_path: str, file_of: dict[str, str]) -> None:
         for file in sorted(set(file_of.values())):
-            with safe_open(os.path.join(self.hf_dir, file), framework="numpy") as fh:
+            with _open(os.path.join(self.hf_dir, file)) as fh:
                 present = set(fh.keys())
             listed = {n for n, f in file_of.items() if f == file}
             if listed - present:
@@ -66,9 +82,7 @@ class SafetensorsReader:
 
     def _handle(self, file: str):
         if file not in self._handles:
-            from safetensors import safe_open
-
-            self._handles[file] = safe_open(os.path.join(self.hf_dir, file), framework="numpy").__enter__()
+            self._handles[file] = _open(os.path.join(self.hf_dir, file)).__enter__()
         return self._handles[file]
 
     def keys(self) -> list[str]:
@@ -92,7 +106,14 @@ class SafetensorsReader:
     def get(self, name: str) -> np.ndarray:
         if name not in self._file_of:
             raise KeyError(f"{self.hf_dir}: no tensor named {name!r}")
-        return self._handle(self._file_of[name]).get_tensor(name)
+        file = self._file_of[name]
+        try:
+            return self._handle(file).get_tensor(name)
+        except Exception as err:  # noqa: BLE001 - SafetensorError has no importable base; name the file
+            if type(err).__name__ != "SafetensorError":
+                raise
+            raise CheckpointFormatError(f"{os.path.join(self.hf_dir, file)}: cannot read tensor {name!r} "
+                                        f"({err})") from None
 
     def close(self) -> None:
         for handle in self._handles.values():
@@ -104,6 +125,19 @@ class SafetensorsReader:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _open(path: str):
+    """``safe_open`` of one file; a damaged file (bad or huge header, truncated body) is a
+    ``CheckpointFormatError`` naming it instead of the library's own exception."""
+    from safetensors import safe_open
+
+    try:
+        return safe_open(path, framework="numpy")
+    except Exception as err:  # noqa: BLE001 - SafetensorError (a Rust exception type) and OSError
+        if isinstance(err, OSError) or type(err).__name__ == "SafetensorError":
+            raise CheckpointFormatError(f"{path}: not a readable safetensors file ({err})") from None
+        raise
 
 
 def write_safetensors(
@@ -138,16 +172,19 @@ def write_safetensors(
         shards[-1].append(name)
         size += nbytes
     contiguous = {n: np.ascontiguousarray(tensors[n]) for n in names}
+    # Every file is written atomically and the index last: a kill never leaves a file a reader would trust.
     if len(shards) == 1:
-        save_file(contiguous, os.path.join(out_dir, SINGLE_FILE), metadata=metadata)
+        with atomic.atomic_path(os.path.join(out_dir, SINGLE_FILE), ".safetensors") as tmp:
+            save_file(contiguous, str(tmp), metadata=metadata)
         return [SINGLE_FILE]
     files, weight_map = [], {}
     for i, shard in enumerate(shards):
         file = f"model-{i + 1:05d}-of-{len(shards):05d}.safetensors"
-        save_file({n: contiguous[n] for n in shard}, os.path.join(out_dir, file), metadata=metadata)
+        with atomic.atomic_path(os.path.join(out_dir, file), ".safetensors") as tmp:
+            save_file({n: contiguous[n] for n in shard}, str(tmp), metadata=metadata)
         files.append(file)
         weight_map.update({n: file for n in shard})
     total = int(sum(a.nbytes for a in contiguous.values()))
-    with open(os.path.join(out_dir, INDEX_FILE), "w") as fh:
-        json.dump({"metadata": {"total_size": total}, "weight_map": weight_map}, fh, indent=2)
+    atomic.write_text(os.path.join(out_dir, INDEX_FILE),
+                      json.dumps({"metadata": {"total_size": total}, "weight_map": weight_map}, indent=2))
     return files + [INDEX_FILE]

@@ -17,7 +17,8 @@ def register(subparsers) -> None:
 
     stats = commands.add_parser("stats", help="action statistics (q01/q99/mean/std/min/max), cached")
     _dataset_arguments(stats)
-    stats.add_argument("--out", help="write dataset_statistics.json here (a file or a directory)")
+    stats.add_argument("--out", help="write dataset_statistics.json here (a file or a directory); without --out "
+                                     "the JSON is printed to stdout")
     stats.add_argument("--split", default="all", help="split to summarize, or 'all' (default, like OpenVLA)")
     stats.add_argument("--no-cache", action="store_true", help="recompute even if a cached result exists")
     stats.add_argument("--skip-bad-episodes", action="store_true",
@@ -27,8 +28,10 @@ def register(subparsers) -> None:
     fixture = commands.add_parser("fixture", help="write a tiny dataset in NAME's real raw schema (for demos, tests)")
     _dataset_arguments(fixture, version=False)
     fixture.add_argument("--episodes", type=int, default=3, help="episodes in the first split (default 3)")
-    fixture.add_argument("--format", choices=("array_record", "tfrecord"), default="array_record")
-    fixture.add_argument("--seed", type=int, default=0)
+    fixture.add_argument("--format", choices=("array_record", "tfrecord"), default="array_record",
+                         help="file format: array_record (random access, default) or tfrecord (as the OXE "
+                              "releases ship)")
+    fixture.add_argument("--seed", type=int, default=0, help="random seed of the generated episodes (default 0)")
     fixture.set_defaults(func=run_fixture)
 
     if importlib.util.find_spec("motionvla_jax.data.inspect_cli") is not None:
@@ -60,6 +63,7 @@ def run_convert(args: argparse.Namespace) -> int:
 
 def run_stats(args: argparse.Namespace) -> int:
     import json
+    import sys
 
     from motionvla_jax.data.stats import dataset_statistics, save_dataset_statistics
 
@@ -68,6 +72,7 @@ def run_stats(args: argparse.Namespace) -> int:
     if args.out:
         print(f"wrote {save_dataset_statistics({args.name: entry}, args.out)}")
     else:
+        print("no --out: printing dataset_statistics.json to stdout", file=sys.stderr)
         print(json.dumps({args.name: entry}, indent=2))
     return 0
 

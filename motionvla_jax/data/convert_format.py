@@ -15,6 +15,7 @@ import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
 
+from motionvla_jax import atomic
 from motionvla_jax.data.sources import TFRecordShards, scan_tfrecord, tfrecord_frame
 
 FORMAT_SUFFIX = {"array_record": "array_record", "tfrecord": "tfrecord"}
@@ -25,17 +26,45 @@ def shard_name(dataset: str, split: str, file_format: str, shard: int, num_shard
 
 
 def rewrite_dataset_info(src_dir: Path, dst_dir: Path, file_format: str, shard_lengths: dict[str, list[int]]) -> None:
-    """Copy ``dataset_info.json`` setting ``fileFormat`` and each split's ``shardLengths``; copy ``features.json``."""
-    info = json.loads((src_dir / "dataset_info.json").read_text())
+    """Copy ``dataset_info.json`` setting ``fileFormat`` and each split's ``shardLengths``; copy ``features.json``.
+
+    Both are written atomically: readers trust them, and ``dataset_info.json`` is what marks a directory as a
+    prepared dataset.
+    """
+    info = read_json(src_dir / "dataset_info.json")
     info["fileFormat"] = file_format
     for split in info.get("splits", []):
         if split["name"] in shard_lengths:
             split["shardLengths"] = [str(n) for n in shard_lengths[split["name"]]]
             split["filepathTemplate"] = "{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}"
             split.pop("numBytes", None)  # byte counts of the old files no longer hold
-    (dst_dir / "dataset_info.json").write_text(json.dumps(info, indent=2))
     if src_dir.resolve() != dst_dir.resolve():
-        shutil.copyfile(src_dir / "features.json", dst_dir / "features.json")
+        atomic.write_bytes(dst_dir / "features.json", (src_dir / "features.json").read_bytes())
+    atomic.write_text(dst_dir / "dataset_info.json", json.dumps(info, indent=2))
+
+
+def read_json(path: Path):
+    """A JSON file's content; a damaged one is one ``ValueError`` naming it."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: not valid JSON ({err})") from None
+
+
+def prepare_output_dir(dst: Path, *, stream=None) -> None:
+    """Refuses a finished dataset at ``dst``; removes a half-written one (no ``dataset_info.json``, which is
+    always written last) so it is rebuilt from scratch; clears partial directories of killed writers."""
+    stream = stream if stream is not None else sys.stderr
+    if (dst / "dataset_info.json").exists():
+        raise ValueError(f"{dst}: already holds a prepared dataset; remove it or choose another --out-dir")
+    if dst.is_dir():
+        print(f"{dst}: half-written output of an interrupted run (no dataset_info.json): replacing it",
+              file=stream)
+        shutil.rmtree(dst)
+    elif dst.exists():
+        raise FileExistsError(f"{dst}: exists and is not a directory")
+    for stale in atomic.remove_stale_partials(dst):
+        print(f"removed {stale} (left by an interrupted run)", file=stream)
 
 
 class Progress:
@@ -64,17 +93,17 @@ def convert_tfrecord_to_array_record(src_dir: str | os.PathLike, dst_dir: str | 
                                      progress_every_s: float = 2.0, stream=None) -> dict[str, list[int]]:
     """Convert one prepared TFRecord dataset directory (``.../NAME/VERSION``) into array_record at ``dst_dir``.
 
-    Returns the shard lengths per split. Refuses to overwrite an existing prepared directory.
+    Returns the shard lengths per split. Refuses to overwrite an existing prepared directory; replaces a
+    half-written one (see ``prepare_output_dir``).
     """
     from array_record.python.array_record_module import ArrayRecordWriter
 
     src, dst = Path(src_dir), Path(dst_dir)
-    info = json.loads((src / "dataset_info.json").read_text())
+    info = read_json(src / "dataset_info.json")
     source_format = info.get("fileFormat", "tfrecord")  # older releases omit it; tfrecord was the only format
     if source_format != "tfrecord":
         raise ValueError(f"{src}: fileFormat is {source_format!r}; convert reads tfrecord datasets")
-    if (dst / "dataset_info.json").exists():
-        raise ValueError(f"{dst}: already holds a prepared dataset; remove it or choose another --out-dir")
+    prepare_output_dir(dst, stream=stream)
     import tensorflow_datasets as tfds
 
     builder = tfds.builder_from_directory(str(src))
@@ -82,20 +111,21 @@ def convert_tfrecord_to_array_record(src_dir: str | os.PathLike, dst_dir: str | 
     splits = {s: [str(p) for p in builder.info.splits[s].filepaths] for s in builder.info.splits}
     total = sum(len(scan_tfrecord(p)) for paths in splits.values() for p in paths)
     progress = Progress(total, f"convert {name}", every_s=progress_every_s, stream=stream)
-    dst.mkdir(parents=True, exist_ok=True)
     lengths: dict[str, list[int]] = {}
-    for split, paths in splits.items():
-        lengths[split] = []
-        for shard, path in enumerate(paths):
-            records = TFRecordShards([path], verify_crc=True)
-            out = dst / shard_name(name, split, "array_record", shard, len(paths))
-            writer = ArrayRecordWriter(str(out), "group_size:1")
-            for i in range(len(records)):
-                writer.write(records[i])
-                progress.update()
-            writer.close()
-            lengths[split].append(len(records))
-    rewrite_dataset_info(src, dst, "array_record", lengths)
+    # Built in DST.partial-PID-X and renamed into place at the end: a kill leaves no directory that looks finished.
+    with atomic.atomic_dir(dst) as work:
+        for split, paths in splits.items():
+            lengths[split] = []
+            for shard, path in enumerate(paths):
+                records = TFRecordShards([path], verify_crc=True, dataset=name)
+                out = work / shard_name(name, split, "array_record", shard, len(paths))
+                writer = ArrayRecordWriter(str(out), "group_size:1")
+                for i in range(len(records)):
+                    writer.write(records[i])
+                    progress.update()
+                writer.close()
+                lengths[split].append(len(records))
+        rewrite_dataset_info(src, work, "array_record", lengths)
     return lengths
 
 
@@ -107,8 +137,7 @@ def write_tfrecord_shards(records: Iterable[bytes], dst_dir: Path, dataset: str,
     lengths = []
     for shard in range(num_shards):
         chunk = records[bounds[shard]:bounds[shard + 1]]
-        with open(dst_dir / shard_name(dataset, split, "tfrecord", shard, num_shards), "wb") as f:
-            for record in chunk:
-                f.write(tfrecord_frame(record))
+        atomic.write_bytes(dst_dir / shard_name(dataset, split, "tfrecord", shard, num_shards),
+                           b"".join(tfrecord_frame(record) for record in chunk))
         lengths.append(len(chunk))
     return lengths

@@ -8,6 +8,7 @@ import io
 import numpy as np
 
 from motionvla_jax.data.errors import EmptyEpisodeError, ImageDecodeError, MissingFieldError, NonFiniteError, ShapeError
+from motionvla_jax.motion.magnitude import first_unrepresentable
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,7 +92,9 @@ def decode_image(data: bytes, *, dataset: str, episode: int | str, step: int, fi
 
 
 def _check_finite(values: np.ndarray, field: str, where: dict) -> None:
-    bad = ~np.isfinite(values)
-    if bad.any():
-        step, dim = (int(i) for i in np.argwhere(bad)[0])
-        raise NonFiniteError(f"non-finite value {values[step, dim]} in dimension {dim}", step=step, field=field, **where)
+    if not np.issubdtype(values.dtype, np.number) or np.issubdtype(values.dtype, np.complexfloating):
+        raise ShapeError(f"expected real numbers, got dtype {values.dtype}", field=field, **where)
+    found = first_unrepresentable(values)  # NaN, inf, or so large that arithmetic on it overflows
+    if found is not None:
+        step, dim, what = found
+        raise NonFiniteError(f"{what} in dimension {dim}", step=step, field=field, **where)

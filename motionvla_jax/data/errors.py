@@ -6,7 +6,6 @@ They all subclass ``DataError`` (a ``ValueError``), so the pipeline can count th
 
 from __future__ import annotations
 
-
 class DataError(ValueError):
     """Bad content in one episode of one dataset."""
 
@@ -37,7 +36,11 @@ def _rebuild(cls, reason, kwargs):
 
 
 class NonFiniteError(DataError):
-    """A NaN or infinite value in an action or state."""
+    """A NaN or infinite value in an action or state, or one too large for arithmetic on it to stay finite."""
+
+
+class CorruptRecordError(DataError):
+    """A stored record that fails its checksum, is truncated or cannot be parsed (a damaged file)."""
 
 
 class EmptyEpisodeError(DataError):

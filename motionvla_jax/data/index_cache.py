@@ -10,14 +10,17 @@ from __future__ import annotations
 import hashlib
 import inspect
 import json
+import logging
 import os
 from pathlib import Path
 
 import numpy as np
 
-from motionvla_jax.data import atomic
+from motionvla_jax import atomic
 
 CACHE_VERSION = "motionvla-index-1"
+
+logger = logging.getLogger(__name__)
 
 
 def cache_file(source, split: str, signal_code: tuple) -> Path | None:
@@ -44,16 +47,21 @@ def load(path: Path | None) -> tuple[np.ndarray, dict[str, int], np.ndarray, np.
     if path is None or not path.is_file():
         return None
     try:
-        with np.load(path) as data:
-            return (data["lengths"].astype(np.int32), json.loads(str(data["skips"])), data["q01"], data["q99"])
-    except (OSError, KeyError, ValueError):
-        return None  # a damaged cache file is rebuilt, never trusted
+        with np.load(path, allow_pickle=False) as data:
+            lengths = data["lengths"].astype(np.int32)
+            skipped = json.loads(str(data["skips"]))
+            q01, q99 = np.asarray(data["q01"], np.float32), np.asarray(data["q99"], np.float32)
+        if lengths.ndim != 1 or not isinstance(skipped, dict) or q01.shape != q99.shape \
+                or not all(isinstance(v, int) for v in skipped.values()) or np.any(lengths < 0):
+            raise ValueError("unexpected content")
+    except Exception as err:  # noqa: BLE001 - BadZipFile, EOFError, zlib.error, ...: a damaged cache is rebuilt
+        logger.warning("ignoring damaged index cache %s (%s: %s); rebuilding it", path, type(err).__name__, err)
+        return None
+    return lengths, skipped, q01, q99
 
 
 def save(path: Path | None, lengths: np.ndarray, skipped: dict[str, int], q01: np.ndarray, q99: np.ndarray) -> None:
     if path is None:
         return
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = atomic.temp_path(path, ".npz")
-    np.savez(tmp, lengths=np.asarray(lengths, np.int32), skips=json.dumps(skipped), q01=q01, q99=q99)
-    tmp.replace(path)  # atomic: a concurrent reader sees the old file or a whole new one
+    with atomic.atomic_path(path, ".npz") as tmp:  # a concurrent reader sees the old file or a whole new one
+        np.savez(tmp, lengths=np.asarray(lengths, np.int32), skips=json.dumps(skipped), q01=q01, q99=q99)

@@ -15,12 +15,15 @@ def register_inspect(subparsers) -> None:
     parser = subparsers.add_parser("inspect", help="print decoded pipeline samples (targets marked) and save images")
     parser.add_argument("name", help="registered dataset name")
     parser.add_argument("--data-dir", required=True, help="tfds data dir holding NAME/VERSION/")
-    parser.add_argument("--stage", default="finetune", choices=("pretrain", "finetune", "action_only"))
+    parser.add_argument("--stage", default="finetune", choices=("pretrain", "finetune", "action_only"),
+                        help="training stage whose prompt is built: pretrain (motion only), finetune (motion then "
+                             "action, default) or action_only")
     parser.add_argument("-n", "--num-samples", type=int, default=3, help="how many samples to show (default 3)")
     parser.add_argument("--out-dir", default="inspect_out", help="where the images are written (default ./inspect_out)")
-    parser.add_argument("--split", default="train")
-    parser.add_argument("--seq-len", type=int, default=128)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--split", default="train", help="dataset split to read (default train)")
+    parser.add_argument("--seq-len", type=int, default=128,
+                        help="token sequence length; a prompt longer than this is skipped (default 128)")
+    parser.add_argument("--seed", type=int, default=0, help="shuffle and augmentation seed (default 0)")
     parser.add_argument("--no-augment", action="store_true", help="evaluation images (plain resize)")
     parser.add_argument("--no-shuffle", action="store_true", help="episodes and steps in order")
     parser.add_argument("--statistics", help="dataset_statistics.json (default: computed once and cached)")
@@ -72,6 +75,8 @@ def run_inspect(args: argparse.Namespace) -> int:
         position += it.skips.total() - skipped_before  # records skipped at load time are not in the batch
         _, episode, step = (int(v) for v in pipe.rows[position])
         position += 1
+        loaded, _ = pipe.loader.episode(0, episode)
+        plan_signal = "differenced end-effector states" if loaded.states is not None else "the actions"
         n = int(batch.lengths[0])
         tokens, mask = batch.tokens[0, :n], batch.loss_mask[0, :n]
         image_path = out_dir / f"{args.name}_{i}.png"
@@ -80,7 +85,10 @@ def run_inspect(args: argparse.Namespace) -> int:
         print(f"--- sample {i}: dataset {args.name}, episode {episode}, step {step}, {n}/{config.seq_len} tokens, "
               f"{int(mask.sum())} targets")
         print(f"motion code {batch.motion_codes[0].tolist()} = {motion.code_to_text(batch.motion_codes[0])!r}")
-        print(f"action (normalized) {[round(float(v), 4) for v in batch.actions[0]]}")
+        print(f"  (the labeler's input: {plan_signal}, scaled by that signal's own q01/q99, not by the action's)")
+        print(f"action, normalized as tokenized (OpenVLA bounds: 2 (a - q01) / (q99 - q01) - 1 clipped to [-1, 1], "
+              f"gripper raw; 0 is the middle of [q01, q99], not 'no motion', so its signs need not match the motion "
+              f"words) {[round(float(v), 4) for v in batch.actions[0]]}")
         if action_ids.size:
             bins = [round(float(v), 4) for v in actions.decode(action_ids)]
             print(f"action tokens {action_ids.tolist()} -> bins {bins}")

@@ -1,7 +1,7 @@
 """Counting of skipped bad data, per dataset and per reason, with the counts in the logs.
 
-Bad content is found in two places: while the index is built (empty episodes, non-finite actions, missing
-instructions: the whole episode leaves the index) and while a record is loaded in a worker (undecodable images,
+Bad content is found in two places: while the index is built (records that fail their checksum, empty episodes,
+non-finite or overflowing actions, missing instructions: the whole episode leaves the index) and while a record is loaded in a worker (undecodable images,
 prompts longer than the sequence, episodes the motion labeler rejects).
 Workers cannot share a counter with the main process, so a worker reports its skips as a dense int array
 ``[num_datasets, len(REASONS)]`` riding along with the next good record; ``SkipCounter.add_dense`` folds it in.
@@ -29,6 +29,7 @@ REASONS = (
     "undecodable_image",
     "prompt_too_long",
     "motion_label_error",
+    "corrupt_record",
     "other_data_error",
 )
 REASON_INDEX = {reason: i for i, reason in enumerate(REASONS)}
@@ -44,6 +45,8 @@ def reason_of(err: Exception) -> str:
     """The skip reason for a data error (the most specific class wins)."""
     if isinstance(err, errors.UnknownDatasetError):
         return "unknown_dataset"
+    if isinstance(err, errors.CorruptRecordError):
+        return "corrupt_record"
     if isinstance(err, errors.EmptyEpisodeError):
         return "empty_episode"
     if isinstance(err, errors.NonFiniteError):

@@ -9,6 +9,7 @@ dataset's own ``features.json``. ``StandardSource`` adds the registry's standard
 from __future__ import annotations
 
 import os
+import re
 import struct
 import threading
 from collections.abc import Sequence
@@ -17,7 +18,7 @@ from typing import Any
 
 from motionvla_jax.data import registry
 from motionvla_jax.data.episode import StandardEpisode
-from motionvla_jax.data.errors import DataError, DatasetNotFoundError
+from motionvla_jax.data.errors import CorruptRecordError, DataError, DatasetNotFoundError
 
 
 def dataset_dir(name: str, data_dir: str | os.PathLike, version: str | None = None) -> Path:
@@ -27,6 +28,8 @@ def dataset_dir(name: str, data_dir: str | os.PathLike, version: str | None = No
     """
     spec = registry.get(name)
     root = Path(data_dir) / name
+    if version is not None:
+        check_version(version)
     candidates = (version,) if version else spec.versions
     for candidate in candidates:
         path = root / candidate
@@ -36,6 +39,18 @@ def dataset_dir(name: str, data_dir: str | os.PathLike, version: str | None = No
     raise DatasetNotFoundError(
         f"dataset {name!r}: no dataset_info.json under {root}/{{{','.join(candidates)}}} "
         f"(found versions: {found or 'none'}); expected the tfds layout DATA_DIR/NAME/VERSION/")
+
+
+VERSION_PATTERN = re.compile(r"[0-9]+\.[0-9]+\.[0-9]+")
+
+
+def check_version(version: str) -> str:
+    """A tfds version ``MAJOR.MINOR.PATCH``; anything else (``../..``, ``1.0.0/x``) is refused before it is joined
+    to a path, so a version can never point outside ``DATA_DIR/NAME``."""
+    if not isinstance(version, str) or not VERSION_PATTERN.fullmatch(version):
+        raise ValueError(f"--version {version!r}: a dataset version is MAJOR.MINOR.PATCH (like 0.1.0), "
+                         "not a path")
+    return version
 
 
 def _image_skip_decoders(features) -> dict:
@@ -58,9 +73,10 @@ def _image_skip_decoders(features) -> dict:
 class TFRecordShards:
     """Random access to the records of TFRecord files through a byte-offset index (built by one header scan)."""
 
-    def __init__(self, paths: Sequence[str | os.PathLike], *, verify_crc: bool = False):
+    def __init__(self, paths: Sequence[str | os.PathLike], *, verify_crc: bool = True, dataset: str = "?"):
         self.paths = [str(p) for p in paths]
         self.verify_crc = verify_crc
+        self.dataset = dataset
         self.index: list[tuple[int, int, int]] = []  # (file number, data offset, data length)
         for number, path in enumerate(self.paths):
             self.index.extend((number, offset, length) for offset, length in scan_tfrecord(path))
@@ -81,13 +97,16 @@ class TFRecordShards:
         # pread carries its own offset: reader threads share the descriptor without a seek/read race.
         data = os.pread(self._fd(number), length + 4, offset)
         if len(data) != length + 4:
-            raise ValueError(f"{self.paths[number]}: record {i} is truncated")
+            raise CorruptRecordError(f"record {i} is truncated (file ends inside it)", dataset=self.dataset,
+                                     episode=i, field="record", file=self.paths[number])
+        # Always verified by default: one flipped bit can turn an action into -7e35 that parses fine.
         if self.verify_crc and struct.unpack("<I", data[length:])[0] != masked_crc32c(data[:length]):
-            raise ValueError(f"{self.paths[number]}: record {i} fails its crc32c check")
+            raise CorruptRecordError(f"record {i} (byte {offset}) fails its crc32c check: the file is damaged",
+                                     dataset=self.dataset, episode=i, field="record", file=self.paths[number])
         return data[:length]
 
     def __getstate__(self):
-        return {"paths": self.paths, "verify_crc": self.verify_crc, "index": self.index}
+        return {"paths": self.paths, "verify_crc": self.verify_crc, "index": self.index, "dataset": self.dataset}
 
     def __setstate__(self, state):
         self.__dict__.update(state)
@@ -142,7 +161,7 @@ class EpisodeSource(Sequence):
     Images stay encoded (bytes). Picklable, so grain worker processes can hold one.
     """
 
-    def __init__(self, path: str | os.PathLike, split: str = "train", *, verify_crc: bool = False):
+    def __init__(self, path: str | os.PathLike, split: str = "train", *, verify_crc: bool = True):
         self.path = Path(path)
         self.split = split
         self.verify_crc = verify_crc
@@ -168,7 +187,8 @@ class EpisodeSource(Sequence):
             self._parts = [builder.as_data_source(s, decoders=self._decoders) for s in splits]
         elif self.file_format == "tfrecord":
             self._parts = tfrecord_parts or [
-                TFRecordShards(builder.info.splits[s].filepaths, verify_crc=self.verify_crc) for s in splits]
+                TFRecordShards(builder.info.splits[s].filepaths, verify_crc=self.verify_crc, dataset=self.name)
+                for s in splits]
         else:
             raise ValueError(f"{self.path}: file format {self.file_format!r} is not supported "
                              "(array_record or tfrecord)")
@@ -195,11 +215,14 @@ class EpisodeSource(Sequence):
             if self.file_format == "array_record":
                 return self._parts[part][local]  # tfds reads and deserializes
             return self._features.deserialize_example_np(self._parts[part][local], decoders=self._decoders)
+        except CorruptRecordError as err:  # the shard's record number is not the episode number across shards
+            raise CorruptRecordError(err.reason, dataset=self.name, episode=index, field="record",
+                                     file=err.file) from None
         except DataError:
             raise
         except Exception as err:  # a corrupt record: say which one instead of a parser traceback
-            raise DataError(f"cannot read record: {type(err).__name__}: {err}", dataset=self.name,
-                            episode=index, field="record", file=str(self.path)) from err
+            raise CorruptRecordError(f"cannot read record: {type(err).__name__}: {err}", dataset=self.name,
+                                     episode=index, field="record", file=str(self.path)) from None
 
     def raw_record(self, index: int) -> bytes:
         """The serialized tf.train.Example of one episode (TFRecord sources only)."""
@@ -224,7 +247,7 @@ class StandardSource(Sequence):
     """``StandardEpisode`` per index of a registered dataset: raw episode + the registry's standardization."""
 
     def __init__(self, name: str, data_dir: str | os.PathLike, split: str = "train", *, version: str | None = None,
-                 verify_crc: bool = False):
+                 verify_crc: bool = True):
         self.spec = registry.get(name)
         self.raw = EpisodeSource(dataset_dir(name, data_dir, version), split, verify_crc=verify_crc)
 

@@ -15,8 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
-from motionvla_jax.data import atomic, registry
+from motionvla_jax import atomic
+from motionvla_jax.data import registry
 from motionvla_jax.data.errors import DataError
+from motionvla_jax.motion.magnitude import MAX_ABS_VALUE
 
 # EEF_POS: six normalized dims, the gripper (absolute 0/1) is not normalized.
 ACTION_NORMALIZATION_MASK = (True, True, True, True, True, True, False)
@@ -89,9 +91,9 @@ def dataset_statistics(name: str, data_dir: str | os.PathLike, *, split: str = "
     path = source.raw.path
     target = cache_path(path, statistics_key(path, source.spec, split), cache_dir)
     if use_cache and target.is_file():
-        cached = json.loads(target.read_text())
+        cached = _read_cache(target, stream)
         # A cache written by a skipping run must not hide bad episodes from a strict one: recompute (and raise).
-        if skip_bad_episodes or not cached.get("num_skipped_episodes"):
+        if cached is not None and (skip_bad_episodes or not cached.get("num_skipped_episodes")):
             print(f"stats {name}: cached {target}", file=stream)
             return cached
     progress = Progress(len(source), f"stats {name}", every_s=progress_every_s, stream=stream)
@@ -114,11 +116,39 @@ def dataset_statistics(name: str, data_dir: str | os.PathLike, *, split: str = "
 
     entry = compute_statistics(episodes())
     entry["num_skipped_episodes"] = skipped
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = atomic.temp_path(target)
-    tmp.write_text(json.dumps(entry, indent=2))
-    tmp.replace(target)  # atomic: a concurrent reader never sees half a file
+    atomic.write_text(target, json.dumps(entry, indent=2))  # a concurrent reader never sees half a file
     return entry
+
+
+def _read_cache(path: Path, stream) -> dict | None:
+    """A cached entry, or None (and a note) when the cache file is damaged: it is then rebuilt, never trusted."""
+    try:
+        entry = json.loads(path.read_text())
+        _check_entry(entry, path, "cache")
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        print(f"stats: ignoring damaged cache {path} ({err}); recomputing", file=stream)
+        return None
+    return entry
+
+
+def _check_entry(entry, path: Path, name: str) -> None:
+    """One dataset's statistics: ``action`` with q01/q99/min/max/mask of equal length, numbers all finite."""
+    if not isinstance(entry, dict) or not isinstance(entry.get("action"), dict):
+        raise ValueError(f"{path}: dataset {name!r}: expected an object with 'action' statistics")
+    lengths = set()
+    for key in ("q01", "q99", "min", "max", "mask"):
+        if key not in entry["action"]:
+            raise ValueError(f"{path}: dataset {name!r} action statistics lack {key!r}")
+        value = entry["action"][key]
+        if not isinstance(value, list) or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                  or (key == "mask" and isinstance(v, bool)) for v in value):
+            raise ValueError(f"{path}: dataset {name!r} field 'action.{key}' must be a list of numbers, got "
+                             f"{json.dumps(value)[:80]}")
+        if key != "mask" and not np.all(np.abs(np.asarray(value, np.float64)) <= MAX_ABS_VALUE):
+            raise ValueError(f"{path}: dataset {name!r} field 'action.{key}' holds a non-finite or too large value")
+        lengths.add(len(value))
+    if len(lengths) != 1:
+        raise ValueError(f"{path}: dataset {name!r} action statistics have different lengths for q01/q99/min/max/mask")
 
 
 def save_dataset_statistics(statistics: dict[str, dict], path: str | os.PathLike) -> Path:
@@ -126,18 +156,24 @@ def save_dataset_statistics(statistics: dict[str, dict], path: str | os.PathLike
     path = Path(path)
     if path.is_dir():
         path = path / "dataset_statistics.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(statistics, indent=2))
-    return path
+    return atomic.write_text(path, json.dumps(statistics, indent=2))
 
 
 def load_dataset_statistics(path: str | os.PathLike) -> dict[str, dict]:
+    """``{dataset: entry}`` from a ``dataset_statistics.json`` (or a directory holding one), every entry checked;
+    a problem is one ``ValueError`` naming the file, the dataset and the field."""
     path = Path(path)
     if path.is_dir():
         path = path / "dataset_statistics.json"
-    statistics = json.loads(path.read_text())
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such statistics file")
+    try:
+        statistics = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: not a valid JSON statistics file ({err})") from None
+    if not isinstance(statistics, dict):
+        raise ValueError(f"{path}: expected a JSON object {{dataset name: statistics}}, got "
+                         f"{type(statistics).__name__}")
     for name, entry in statistics.items():
-        for key in ("q01", "q99", "min", "max", "mask"):
-            if key not in entry.get("action", {}):
-                raise ValueError(f"{path}: dataset {name!r} action statistics lack {key!r}")
+        _check_entry(entry, path, name)
     return statistics

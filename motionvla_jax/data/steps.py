@@ -5,9 +5,30 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import warnings
+
 import numpy as np
 
 from motionvla_jax.data.errors import EmptyEpisodeError, MissingFieldError, NonFiniteError, ShapeError
+from motionvla_jax.motion.magnitude import first_unrepresentable
+
+
+class IntegerFeatureWarning(UserWarning):
+    """A numeric feature stored as integers that is read as float32 (said once per dataset and feature)."""
+
+
+def schema_dtype(dataset: str, path: str) -> str | None:
+    """The dtype the public release declares for step feature ``path`` ("action/world_vector"), if known."""
+    from motionvla_jax.data.schemas import RAW_SCHEMAS
+
+    node = RAW_SCHEMAS.get(dataset, {}).get("steps")
+    for key in path.split("/"):
+        if not isinstance(node, dict) or key not in node:
+            return None
+        node = node[key]
+    if isinstance(node, tuple) and node and node[0] in ("tensor", "scalar"):
+        return node[-1]
+    return None
 
 
 class StepTable:
@@ -57,12 +78,22 @@ class StepTable:
             if value.shape != shape:
                 raise ShapeError(f"expected shape {shape}, got {value.shape}", **self._where(t, path))
             rows.append(value)
-        values = np.stack(rows).astype(np.float32)
-        bad = ~np.isfinite(values.reshape(len(values), -1))
-        if bad.any():
-            step, dim = (int(i) for i in np.argwhere(bad)[0])
-            raise NonFiniteError(f"non-finite value in element {dim}", **self._where(step, path))
-        return values
+        values = np.stack(rows)
+        if not np.issubdtype(values.dtype, np.number) or np.issubdtype(values.dtype, np.complexfloating):
+            raise ShapeError(f"expected real numbers, got dtype {values.dtype}", **self._where(None, path))
+        if not np.issubdtype(values.dtype, np.floating):
+            declared = schema_dtype(self.dataset, path)
+            if declared is not None and declared.startswith("float"):
+                raise ShapeError(f"stored as {values.dtype} but the dataset's schema declares {declared}; "
+                                 "the file does not match its release", **self._where(None, path))
+            warnings.warn(f"dataset {self.dataset!r}: feature {path!r} is stored as {values.dtype}; "
+                          "read as float32", IntegerFeatureWarning, stacklevel=2)
+        flat = values.reshape(len(values), -1)
+        found = first_unrepresentable(flat)  # checked before the cast: 1e308 must not turn into a quiet inf
+        if found is not None:
+            step, dim, what = found
+            raise NonFiniteError(f"{what} in element {dim}", **self._where(step, path))
+        return values.astype(np.float32)
 
     def text(self, step: int, path: str) -> str:
         value = self.raw(step, path)
