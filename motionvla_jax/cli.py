@@ -21,6 +21,7 @@ GROUPS = {
     "train": "motionvla_jax.train.cli",
     "sweep": "motionvla_jax.train.sweep",
     "plot": "motionvla_jax.train.plot",
+    "sim": "motionvla_jax.sim.cli",
 }
 
 

@@ -16,66 +16,47 @@ convention so the motion labeler sees them exactly as it sees a standardized OXE
 * State. The hand position (obs[0:3], same frame change), zeros for roll/pitch/yaw, and the finger opening obs[3].
 
 Episodes stop at the first successful step, as a demonstration would. Control rate: 80 Hz (dt = 0.0125 s).
+The environment, initial states and conventions are the sim room's (motionvla_jax/sim/metaworld_env.py); the
+10 Hz RLDS dataset for training is `motionvla sim generate metaworld`.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 
 import numpy as np
 
-TASKS = {
-    "pick-place-v3": "pick up the puck and place it at the goal",
-    "reach-v3": "reach to the goal position",
-    "push-v3": "push the puck to the goal",
-    "drawer-open-v3": "open the drawer",
-    "drawer-close-v3": "close the drawer",
-    "button-press-topdown-v3": "press the button from the top",
-    "door-open-v3": "open the door",
-    "window-open-v3": "slide the window open",
-    "peg-insert-side-v3": "insert the peg into the hole from the side",
-    "basketball-v3": "put the ball into the basket",
-    "coffee-push-v3": "push the mug under the coffee machine",
-    "hammer-v3": "hammer the nail into the wall",
-}
-FPS = 80.0
-ACTION_SCALE_M = 0.01
-MAX_STEPS = 500
+from motionvla_jax.sim import metaworld_env as mw
+
+# The sample's tasks (instructions come from the sim room's one table, motionvla_jax/sim/metaworld_env.py).
+SAMPLE_TASKS = ("pick-place-v3", "reach-v3", "push-v3", "drawer-open-v3", "drawer-close-v3",
+                "button-press-topdown-v3", "door-open-v3", "window-open-v3", "peg-insert-side-v3", "basketball-v3",
+                "coffee-push-v3", "hammer-v3")
+FPS = mw.SIM_HZ
 
 
-def _to_standard_xyz(world: np.ndarray) -> np.ndarray:
-    return np.stack([world[..., 1], -world[..., 0], world[..., 2]], axis=-1)
-
-
-def rollout(task: str, seed: int) -> tuple[np.ndarray, np.ndarray, bool]:
-    import gymnasium as gym
-    import metaworld  # noqa: F401  (registers the gymnasium ids)
-    from metaworld.policies import ENV_POLICY_MAP
-
-    env = gym.make("Meta-World/MT1", env_name=task, seed=seed)
-    try:
-        obs, _ = env.reset(seed=seed)
-        policy = ENV_POLICY_MAP[task]()
-        actions, states, success = [], [], False
-        for _ in range(MAX_STEPS):
-            command = np.clip(policy.get_action(obs), -1.0, 1.0)
-            state = np.zeros(7, np.float32)
-            state[:3] = _to_standard_xyz(obs[:3])
-            state[6] = obs[3]
-            action = np.zeros(7, np.float32)
-            action[:3] = _to_standard_xyz(command[:3]) * ACTION_SCALE_M
-            action[6] = 1.0 - np.clip(command[3], 0.0, 1.0)
-            actions.append(action)
-            states.append(state)
-            obs, _, _, _, info = env.step(command)
-            if info["success"]:
-                success = True
-                break
-        return np.stack(actions), np.stack(states), success
-    finally:
-        env.close()
+def rollout(env: mw.MetaWorldEnv, init: mw.InitialState) -> tuple[np.ndarray, np.ndarray, bool]:
+    """One expert episode at the full 80 Hz physics rate, in the standardized 7-D convention (see the docstring)."""
+    obs = env.reset(init)
+    policy = mw.expert_policy(env.task)
+    actions, states, success = [], [], False
+    while not env.done:
+        command = mw.clip_command(policy.get_action(obs))
+        state = np.zeros(7, np.float32)
+        state[:3] = mw.to_standard_xyz(obs[:3])
+        state[6] = obs[3]
+        action = np.zeros(7, np.float32)
+        action[:3] = mw.to_standard_xyz(command[:3]) * mw.ACTION_SCALE_M
+        action[6] = mw.gripper_open(command[3])
+        actions.append(action)
+        states.append(state)
+        obs, _, success = env.step(command)
+        if success:
+            break
+    return np.stack(actions), np.stack(states), success
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -84,21 +65,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes-per-task", type=int, default=2)
     args = parser.parse_args(argv)
 
+    os.environ.setdefault("MUJOCO_GL", "egl")
     actions, states, ends, tasks, instructions = [], [], [], [], []
-    jobs = [(task, seed) for task in TASKS for seed in range(args.episodes_per_task)]
+    jobs = [init for task in SAMPLE_TASKS for init in mw.initial_states(task, 0, args.episodes_per_task)]
     start = time.time()
-    for i, (task, seed) in enumerate(jobs):
-        a, s, ok = rollout(task, seed)
+    for i, init in enumerate(jobs):
+        with mw.MetaWorldEnv(init.task, image_size=None) as env:
+            a, s, ok = rollout(env, init)
         if not ok:
-            print(f"skip {task} seed {seed}: the expert did not succeed in {MAX_STEPS} steps", file=sys.stderr)
+            print(f"skip {init.label}: the expert did not succeed in {mw.MAX_SIM_STEPS} steps", file=sys.stderr)
             continue
         actions.append(a)
         states.append(s)
         ends.append(sum(len(x) for x in actions))
-        tasks.append(task)
-        instructions.append(TASKS[task])
+        tasks.append(init.task)
+        instructions.append(mw.TASKS[init.task])
         eta = (time.time() - start) / (i + 1) * (len(jobs) - i - 1)
-        print(f"[{i + 1}/{len(jobs)}] {task} seed {seed}: {len(a)} steps (ETA {eta:.0f} s)", file=sys.stderr)
+        print(f"[{i + 1}/{len(jobs)}] {init.label}: {len(a)} steps (ETA {eta:.0f} s)", file=sys.stderr)
     np.savez_compressed(
         args.out,
         actions=np.concatenate(actions),

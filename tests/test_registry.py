@@ -18,9 +18,12 @@ PAPER_SETS = {
 }
 
 
+SIMULATED = {"metaworld_v3"}  # self-generated (motionvla sim generate), version 1.0.0
+
+
 def test_registry_covers_the_papers_datasets_with_release_versions():
-    assert set(registry.names()) == PAPER_SETS
-    for name in registry.names():
+    assert set(registry.names()) == PAPER_SETS | SIMULATED
+    for name in PAPER_SETS:
         spec = registry.get(name)
         expected = "1.0.0" if name.startswith("libero") or name == "bridge_orig" else "0.1.0"
         assert spec.versions == (expected,)

@@ -168,11 +168,19 @@ def _bridge(x: Latent, rng) -> dict:
     return {"action": action, "observation/state": np.concatenate([x.pos[:t], x.euler[:t], x.open[:, None]], 1)}
 
 
+def _metaworld(x: Latent, rng) -> dict:
+    # No rotation action (zeros); the hand state carries the orientation as a quaternion (x, y, z, w).
+    t = len(x.open)
+    state = np.concatenate([x.pos[:t], tr.quaternion_from_euler(x.euler[:t]), (0.04 * x.open)[:, None]], 1)
+    return {"action": np.concatenate([x.dpos, np.zeros_like(x.dpos), x.open[:, None]], 1), "observation/state": state}
+
+
 ENCODERS: dict[str, Encoder] = {
     "furniture_bench_dataset_converted_externally_to_rlds": _furniture, "jaco_play": _jaco, "taco_play": _taco,
     "viola": _viola, "berkeley_autolab_ur5": _ur5, "stanford_hydra_dataset_converted_externally_to_rlds": _hydra,
     "austin_sailor_dataset_converted_externally_to_rlds": _sailor,
     **{f"libero_{s}_no_noops": _libero for s in ("spatial", "object", "goal", "10")}, "bridge_orig": _bridge,
+    "metaworld_v3": _metaworld,
 }
 
 
@@ -182,6 +190,9 @@ def _jpeg(image: np.ndarray) -> bytes:
     buffer = io.BytesIO()
     Image.fromarray(image).save(buffer, format="JPEG", quality=90)
     return buffer.getvalue()
+
+
+encode_jpeg = _jpeg  # public name for writers outside this module (sim.generate)
 
 
 def _frame(shape: tuple[int, ...], step: int, episode: int) -> np.ndarray:
@@ -287,12 +298,29 @@ def write_fixture(name: str, data_dir: str | Path, *, num_episodes: int = 3, see
     return Fixture(final, name, file_format, truth)
 
 
-def _prepare_array_record(name: str, version: str, episodes: dict[str, list[dict]], scratch: Path) -> Path:
+def write_episodes(name: str, version: str, episodes: dict[str, list[dict]], data_dir: str | Path, *,
+                   schema: dict | None = None, description: str | None = None) -> Path:
+    """Write raw episodes (nested dicts, images as encoded bytes) as a tfds array_record dataset at
+    ``data_dir/NAME/VERSION`` with the same writer as the fixtures; ``schema`` defaults to ``RAW_SCHEMAS[name]``.
+    Used by ``sim.generate`` for real simulator data."""
+    final = Path(data_dir) / name / version
+    if final.exists():
+        raise ValueError(f"write_episodes({name!r}): {final} already exists")
+    with tempfile.TemporaryDirectory(prefix="motionvla_rlds_") as scratch:
+        written = _prepare_array_record(name, version, episodes, Path(scratch), schema=schema,
+                                        description=description)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copytree(written, final)
+    return final
+
+
+def _prepare_array_record(name: str, version: str, episodes: dict[str, list[dict]], scratch: Path, *,
+                          schema: dict | None = None, description: str | None = None) -> Path:
     import tensorflow_datasets as tfds
 
     from motionvla_jax.data.schemas import to_tfds_features
 
-    features = to_tfds_features(RAW_SCHEMAS[name])
+    features = to_tfds_features(RAW_SCHEMAS[name] if schema is None else schema)
 
     with tfds.core.registered.skip_registration():
         class FixtureBuilder(tfds.core.GeneratorBasedBuilder):
@@ -302,7 +330,8 @@ def _prepare_array_record(name: str, version: str, episodes: dict[str, list[dict
 
             def _info(self):
                 # disable_shuffling keeps record order = generation order, so tests can match the truth.
-                return tfds.core.DatasetInfo(builder=self, features=features, disable_shuffling=True)
+                return tfds.core.DatasetInfo(builder=self, features=features, disable_shuffling=True,
+                                             description=description)
 
             def _split_generators(self, dl_manager):
                 return {split: self._generate_examples(split) for split in episodes}

@@ -192,6 +192,22 @@ _SPECS = [
 _REGISTRY: dict[str, DatasetSpec] = {spec.name: spec for spec in _SPECS}
 
 
+# --- Self-generated simulator data (motionvla sim generate metaworld) -------------------------------------------
+
+def standardize_metaworld(steps: StepTable) -> Standardized:
+    # Written already standardized (sim/metaworld_env.py): xyz metres in the standard frame, zero rotation,
+    # gripper 1 = open, at 10 Hz. State: hand xyz, hand quaternion (x, y, z, w), finger opening. The hand cannot
+    # be rotated (no rotation action); its quaternion only records a few degrees of physical wobble, which would
+    # read as tilt/rotate motion, so the standardized state keeps the position and zero orientation.
+    actions = steps.array("action", (7,))
+    state = steps.array("observation/state", (8,))
+    return Standardized(actions, _state(state[:, :3], np.zeros((len(state), 3), np.float32), actions), ALL)
+
+
+_REGISTRY["metaworld_v3"] = _spec("metaworld_v3", "1.0.0", 10, "observation/image", "language_instruction",
+                                  standardize_metaworld, "Meta-World scripted experts, 80 Hz physics at 10 Hz")
+
+
 def names() -> tuple[str, ...]:
     """Registered dataset names, in registry order."""
     return tuple(_REGISTRY)

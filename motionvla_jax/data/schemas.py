@@ -39,6 +39,16 @@ def _external(action_dim: int, observation: dict, *, embedding: bool = True, ste
     return {"steps": step, "episode_metadata": {"file_path": TEXT, **(metadata or {})}}
 
 
+def metaworld_schema(image_size: int = 128) -> dict[str, Any]:
+    """Self-generated Meta-World v3 demonstrations (``motionvla sim generate metaworld``): a converted-externally
+    style release with the 7-D action already standardized, hand state (xyz, quaternion xyzw in the standard frame,
+    finger opening), the raw 39-D observation, and per-episode task, initial state, success step and rates."""
+    return _external(7, {"image": _img(image_size, image_size), "state": _vec(8), "full_state": _vec(39)},
+                     embedding=False,
+                     metadata={"task": TEXT, "init_seed": ("scalar", "int32"), "init_index": ("scalar", "int32"),
+                               "success_substep": ("scalar", "int32"), "control_hz": F32, "sim_hz": F32})
+
+
 _LIBERO = _external(7, {"image": _img(256, 256), "wrist_image": _img(256, 256), "state": _vec(8),
                         "joint_state": _vec(7)}, embedding=False)
 
@@ -75,6 +85,7 @@ RAW_SCHEMAS: dict[str, dict[str, Any]] = {
         7, {f"image_{i}": _img(256, 256) for i in range(4)} | {"state": _vec(7)},
         metadata={"episode_id": ("scalar", "int32"), **{f"has_image_{i}": BOOL for i in range(4)},
                   "has_language": BOOL}),
+    "metaworld_v3": metaworld_schema(128),
 }
 
 # Splits of the real releases; fixtures write each (the first one gets the requested number of episodes).
