@@ -5,6 +5,12 @@ right-padded prompts of different lengths share a batch. Each row continues from
 token; its new tokens take RoPE positions ``length, length + 1, ...``. Decoding is greedy at
 temperature 0, otherwise categorical sampling; an optional allowed-token mask (per step or shared)
 constrains the choice, e.g. to the 256 action ids.
+
+A ``TokenFSM`` instead makes the allowed set depend on what was generated (a grammar): each row carries a
+state, the state's row of ``allowed`` masks the choice and ``next_state`` moves it on. The tables are over a
+sub-vocabulary ``vocab [U]`` of the ids the machine can emit, so with a tied output projection only those U
+rows of the embedding are scored per step (the full ``[V]`` logits are never formed). The loop is a
+``lax.while_loop`` that stops once every row is in a final state.
 """
 
 from __future__ import annotations
@@ -30,6 +36,51 @@ class GenerateOutput:
     tokens: jax.Array  # int32 [B, N]; after eos, rows repeat eos
     num_tokens: jax.Array  # int32 [B]: tokens up to and including the first eos (N when none)
     logits: jax.Array | None  # float32 [B, N, V] of each step, before masking, when asked for
+    finished: jax.Array | None = None  # bool [B]: row reached a final state of the FSM (FSM decoding only)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class TokenFSM:
+    """A finite-state constraint over a sub-vocabulary: in state ``s`` choose ``u`` with ``allowed[s, u]``, emit
+    ``vocab[u]``, go to ``next_state[s, u]``; generation of a row ends when it enters a state with ``final``."""
+
+    vocab: jax.Array  # int32 [U]: the ids the machine can emit
+    allowed: jax.Array  # bool [S, U]
+    next_state: jax.Array  # int32 [S, U]
+    final: jax.Array  # bool [S]
+
+    @classmethod
+    def from_numpy(cls, vocab, allowed, next_state, final) -> TokenFSM:
+        """Checked tables -> device arrays. Raises ``GenerateInputError`` on inconsistent tables."""
+        vocab, allowed = np.asarray(vocab), np.asarray(allowed, bool)
+        next_state, final = np.asarray(next_state), np.asarray(final, bool)
+        states = final.shape[0] if final.ndim == 1 else -1
+        if vocab.ndim != 1 or allowed.shape != (states, vocab.shape[0]) or next_state.shape != allowed.shape:
+            raise GenerateInputError(f"TokenFSM tables need vocab [U], allowed/next_state [S, U], final [S]; got "
+                                     f"{vocab.shape}, {allowed.shape}, {next_state.shape}, {final.shape}")
+        if vocab.size == 0 or vocab.min() < 0:
+            raise GenerateInputError("TokenFSM vocab must be non-empty token ids >= 0")
+        if next_state.min() < 0 or next_state.max() >= states:
+            raise GenerateInputError(f"TokenFSM next_state must lie in [0, {states})")
+        dead = np.flatnonzero(~final & ~allowed.any(axis=1))
+        if dead.size:
+            raise GenerateInputError(f"TokenFSM state {int(dead[0])} is not final and allows no token")
+        return cls(vocab=jnp.asarray(vocab, jnp.int32), allowed=jnp.asarray(allowed),
+                   next_state=jnp.asarray(next_state, jnp.int32), final=jnp.asarray(final))
+
+    @property
+    def num_states(self) -> int:
+        return int(self.final.shape[0])
+
+
+def candidate_logits(model: Qwen2, hidden: jax.Array, ids: jax.Array) -> jax.Array:
+    """float32 ``[..., U]`` equal to ``model.logits(hidden)[..., ids]``; with a tied head only those U embedding
+    rows are multiplied (the same products as ``Embed.attend``)."""
+    if model.cfg.tie_embeddings:
+        rows = model.embed(ids[None])[0]
+        return jnp.einsum("...d,ud->...u", hidden.astype(rows.dtype), rows, preferred_element_type=jnp.float32)
+    return jnp.take(model.logits(hidden[..., None, :])[..., 0, :], ids, axis=-1)
 
 
 def _choose(logits: jax.Array, allowed: jax.Array | None, key: jax.Array, temperature: jax.Array, greedy: bool):
@@ -38,6 +89,76 @@ def _choose(logits: jax.Array, allowed: jax.Array | None, key: jax.Array, temper
     if greedy:
         return jnp.argmax(logits, axis=-1).astype(jnp.int32)
     return jax.random.categorical(key, logits / temperature, axis=-1).astype(jnp.int32)
+
+
+def _choose_fsm(cand: jax.Array, fsm: TokenFSM, state: jax.Array, key: jax.Array, temperature: jax.Array,
+                greedy: bool) -> tuple[jax.Array, jax.Array]:
+    """Pick within the state's allowed row of the sub-vocabulary: (token ids [B], next states [B])."""
+    masked = jnp.where(fsm.allowed[state], cand, -jnp.inf)
+    if greedy:
+        column = jnp.argmax(masked, axis=-1)
+    else:
+        column = jax.random.categorical(key, masked / temperature, axis=-1)
+    return fsm.vocab[column], fsm.next_state[state, column]
+
+
+def decode_fsm(model: Qwen2, embeds: jax.Array, valid: jax.Array, key: jax.Array, temperature: jax.Array,
+               fsm: TokenFSM, start_states: jax.Array, *, max_new_tokens: int, cache_size: int, greedy: bool,
+               return_logits: bool = False) -> GenerateOutput:
+    """The FSM-constrained decode, traceable inside a caller's jit (the policy fuses it with the vision towers).
+
+    Rows advance in lockstep; a row that reached a final state emits -1 from then on and the loop ends when all
+    rows have (or after ``max_new_tokens``). ``num_tokens`` counts each row's tokens up to its final state.
+    """
+    batch = embeds.shape[0]
+    lengths = jnp.sum(valid, axis=1).astype(jnp.int32)
+    hidden, cache = model(embeds, positions_from_valid(valid), valid, cache=model.init_cache(batch, cache_size))
+    last = hidden[jnp.arange(batch), jnp.maximum(lengths - 1, 0)]
+    keys = jax.random.split(key, max_new_tokens)
+
+    def score(h):  # h [B, D] -> (candidate logits [B, U], full logits [B, V] or None)
+        if return_logits:
+            full = model.logits(h[:, None])[:, 0]
+            return jnp.take(full, fsm.vocab, axis=-1), full
+        return candidate_logits(model, h, fsm.vocab), None
+
+    cand, full = score(last)
+    first, state = _choose_fsm(cand, fsm, start_states, keys[0], temperature, greedy)
+    tokens = jnp.full((batch, max_new_tokens), -1, jnp.int32).at[:, 0].set(first)
+    logits = None
+    if return_logits:
+        logits = jnp.zeros((batch, max_new_tokens, full.shape[-1]), jnp.float32).at[:, 0].set(full)
+    carry = (jnp.int32(1), cache, first, state, fsm.final[state], tokens, jnp.ones((batch,), jnp.int32), logits)
+
+    def cond(carry):
+        t, done = carry[0], carry[4]
+        return (t < max_new_tokens) & ~jnp.all(done)
+
+    def body(carry):
+        t, cache, prev, state, done, tokens, count, logits = carry
+        ones = jnp.ones((batch, 1), bool)
+        hidden, cache = model(model.embed(jnp.maximum(prev, 0)[:, None]), (lengths + t - 1)[:, None], ones,
+                              cache=cache)
+        cand, full = score(hidden[:, 0])
+        token, nxt = _choose_fsm(cand, fsm, state, keys[t], temperature, greedy)
+        token = jnp.where(done, -1, token)
+        state = jnp.where(done, state, nxt)
+        tokens = tokens.at[:, t].set(token)
+        if return_logits:
+            logits = logits.at[:, t].set(full)
+        count = count + (~done).astype(jnp.int32)
+        return t + 1, cache, token, state, done | fsm.final[state], tokens, count, logits
+
+    _, _, _, _, done, tokens, count, logits = jax.lax.while_loop(cond, body, carry)
+    return GenerateOutput(tokens=tokens, num_tokens=count, logits=logits, finished=done)
+
+
+@functools.partial(jax.jit, static_argnames=("graphdef", "max_new_tokens", "cache_size", "greedy", "return_logits"))
+def _generate_fsm(graphdef, state, embeds, valid, key, temperature, fsm, start_states, *, max_new_tokens, cache_size,
+                  greedy, return_logits):
+    return decode_fsm(nnx.merge(graphdef, state), embeds, valid, key, temperature, fsm, start_states,
+                      max_new_tokens=max_new_tokens, cache_size=cache_size, greedy=greedy,
+                      return_logits=return_logits)
 
 
 @functools.partial(
@@ -95,12 +216,16 @@ def generate(
     eos_id: int | None = None,
     cache_size: int | None = None,
     return_logits: bool = False,
+    fsm: TokenFSM | None = None,
+    start_states: jax.Array | np.ndarray | None = None,
 ) -> GenerateOutput:
     """Continue each prompt row by ``max_new_tokens`` tokens.
 
     ``embeds`` float ``[B, L, D]`` and ``valid`` bool ``[B, L]`` (right padding); ``allowed`` bool ``[V]``
     or ``[max_new_tokens, V]``; ``key`` is required when ``temperature > 0``; ``cache_size`` defaults to
-    ``L + max_new_tokens``.
+    ``L + max_new_tokens``. With ``fsm`` (and ``start_states`` int ``[B]``, default state 0) the choice follows
+    the machine instead of ``allowed``/``eos_id``, ``max_new_tokens`` is the cap, and slots after a row's final
+    state hold -1.
     """
     vocab = model.cfg.vocab
     if max_new_tokens < 1:
@@ -134,6 +259,27 @@ def generate(
             raise GenerateInputError("allowed mask leaves some step with no allowed token")
     if eos_id is not None and not 0 <= eos_id < vocab:
         raise GenerateInputError(f"eos_id {eos_id} is outside the vocabulary of {vocab}")
+    if fsm is not None:
+        if allowed is not None or eos_id is not None:
+            raise GenerateInputError("fsm replaces allowed and eos_id; pass only one of them")
+        if int(jnp.max(fsm.vocab)) >= vocab:
+            raise GenerateInputError(f"TokenFSM vocab holds ids outside the vocabulary of {vocab}")
+        batch = embeds.shape[0]
+        start_states = np.zeros(batch, np.int32) if start_states is None else np.asarray(start_states, np.int32)
+        if start_states.shape != (batch,) or start_states.min() < 0 or start_states.max() >= fsm.num_states:
+            raise GenerateInputError(f"start_states must be [{batch}] states in [0, {fsm.num_states}), got "
+                                     f"{start_states.tolist()}")
+        if bool(np.asarray(fsm.final)[start_states].any()):
+            raise GenerateInputError(f"start_states {start_states.tolist()} include a final state")
+        graphdef, state = nnx.split(model)
+        return _generate_fsm(
+            graphdef, state, jnp.asarray(embeds), jnp.asarray(valid, bool),
+            jax.random.key(0) if key is None else key, jnp.float32(max(temperature, 1e-6)), fsm,
+            jnp.asarray(start_states), max_new_tokens=max_new_tokens, cache_size=cache_size, greedy=greedy,
+            return_logits=return_logits,
+        )
+    elif start_states is not None:
+        raise GenerateInputError("start_states needs an fsm")
     graphdef, state = nnx.split(model)
     return _generate(
         graphdef, state, jnp.asarray(embeds), jnp.asarray(valid, bool),
