@@ -136,7 +136,7 @@ def check_unnorm_key(suite: str, metadata: Mapping[str, Any], source: str) -> st
     if key not in unnorm_candidates(suite):
         raise EvalError(
             f"{source}: the policy de-normalizes with unnorm_key={key!r}, but {suite} needs one of "
-            f"{list(unnorm_candidates(suite))} (serve the checkpoint with --unnorm-key, or pass "
+            f"{list(unnorm_candidates(suite))} (serve or load a checkpoint with --unnorm-key KEY, or pass "
             "--no-unnorm-check to evaluate anyway)")
     return key
 
@@ -156,12 +156,16 @@ class EpisodeOutcome:
     seconds: float
 
 
+StepHook = Callable[[int, np.ndarray, np.ndarray, Any, np.ndarray], None]
+
+
 def run_episode(env: Any, policy: PolicyLike, instruction: str, init_state: np.ndarray, *, max_steps: int,
                 num_steps_wait: int = 10, jpeg: bool = True, record: bool = False,
-                on_step: Callable[[int, np.ndarray, np.ndarray], None] | None = None) -> EpisodeOutcome:
+                on_step: StepHook | None = None) -> EpisodeOutcome:
     """One OpenVLA-protocol episode on a LIBERO env: reset, fixed initial state, wait steps, policy steps.
 
-    ``on_step(t, image_sent, env_action)`` sees every policy step (tests check the flip and the gripper mapping).
+    ``on_step(t, rendered, image_sent, reply, env_action)`` sees every policy step: the frame as rendered, the image
+    sent to the policy, its reply and the command given to the env (tests check the flip and the gripper mapping).
     """
     start = time.monotonic()
     env.reset()
@@ -177,7 +181,7 @@ def run_episode(env: Any, policy: PolicyLike, instruction: str, init_state: np.n
         reply = policy.infer(image, instruction)
         command = libero_action(reply.action)
         if on_step is not None:
-            on_step(steps, image, command)
+            on_step(steps, obs["agentview_image"], image, reply, command)
         motions.append(reply.motion)
         if record:
             frames.append(rotate180(obs["agentview_image"]))
@@ -248,11 +252,12 @@ def suite_tasks(suite_name: str) -> list[tuple[int, str, str]]:
 
 
 def evaluate(policy_for_suite: Callable[[str], PolicyLike], config: LiberoConfig, out_dir: str, *,
-             label: str = "policy", progress: bool = True) -> dict:
+             label: str = "policy", progress: bool = True, on_step: StepHook | None = None) -> dict:
     """Runs the configured suites / tasks / trials and writes the result files; returns the results dict.
 
     ``policy_for_suite(suite)`` gives the policy to use for a suite (a server connection, or an in-process policy
-    built with that suite's ``unnorm_key``).
+    built with that suite's ``unnorm_key``); it is called after the suite's first environment is built, so a server
+    that is still compiling and the simulator start-up overlap.
     """
     from tqdm.auto import tqdm
 
@@ -288,20 +293,23 @@ def evaluate(policy_for_suite: Callable[[str], PolicyLike], config: LiberoConfig
                        if any((suite, name, k) not in done for k in range(config.trials))]
             if not pending:
                 continue
-            policy = policy_for_suite(suite)
-            if config.unnorm_check:
-                check_unnorm_key(suite, policy.metadata, getattr(policy, "address", "policy"))
-            metadata_seen[suite] = dict(policy.metadata) | {"image_path": describe_image_path(policy.metadata)}
+            policy = None
             for task_id, name, instruction in pending:
                 env, task, init_states = make_env(suite, task_id, config.resolution, config.env_seed)
                 try:
+                    if policy is None:
+                        policy = policy_for_suite(suite)
+                        if config.unnorm_check:
+                            check_unnorm_key(suite, policy.metadata, getattr(policy, "address", "policy"))
+                        metadata_seen[suite] = dict(policy.metadata) | {
+                            "image_path": describe_image_path(policy.metadata)}
                     for trial in range(config.trials):
                         if (suite, name, trial) in done:
                             continue
                         outcome = run_episode(env, policy, task.language, init_states[trial],
                                               max_steps=config.steps_for(suite),
                                               num_steps_wait=config.num_steps_wait, jpeg=config.jpeg,
-                                              record=config.videos)
+                                              record=config.videos, on_step=on_step)
                         record = R.EpisodeRecord(suite, name, trial, outcome.success, outcome.steps,
                                                  round(outcome.seconds, 3), tuple(outcome.motions), instruction)
                         log.append(record)

@@ -127,7 +127,7 @@ def check_unnorm_key(metadata: Mapping[str, Any], source: str) -> str:
     key = metadata.get("unnorm_key")
     if key not in BRIDGE_UNNORM_KEYS:
         raise EvalError(f"{source}: the policy de-normalizes with unnorm_key={key!r}, but SimplerEnv Bridge needs "
-                        f"one of {list(BRIDGE_UNNORM_KEYS)} (serve the checkpoint with --unnorm-key, or pass "
+                        f"one of {list(BRIDGE_UNNORM_KEYS)} (serve or load a checkpoint with --unnorm-key KEY, or pass "
                         "--no-unnorm-check)")
     return key
 

@@ -62,7 +62,8 @@ def _label(args) -> str:
     if args.checkpoint:
         from pathlib import Path
 
-        return Path(args.checkpoint).resolve().name
+        path = Path(args.checkpoint).resolve()  # a workdir, or WORKDIR/checkpoints/STEP
+        return f"{path.parent.parent.name}@{path.name}" if path.name.isdigit() else path.name
     return args.server
 
 
@@ -74,26 +75,33 @@ def _connect(args):
 
 
 def _local_factory(checkpoint: str, unnorm_key: str | None, candidates):
-    """suite -> in-process policy de-normalizing with that suite's statistics (one Policy per key, cached)."""
+    """benchmark name -> in-process policy de-normalizing with that benchmark's statistics.
+
+    The checkpoint is loaded once; one ``Policy`` per statistics key shares the model and its compiled program.
+    Without ``--unnorm-key`` the key is the first of ``candidates(name)`` the checkpoint holds, else its only key
+    (the benchmark's unnorm check then says it does not fit), else an error listing what it holds.
+    """
     from motionvla_client.adapter import LocalPolicy
     from motionvla_client.errors import EvalError
-    from motionvla_jax.policy import Policy, PolicyInputError
+    from motionvla_jax.policy import Policy
+    from motionvla_jax.train.checkpoint import load_inference
 
+    ckpt = load_inference(checkpoint)
+    held = sorted(ckpt.statistics)
     cache: dict = {}
 
     def for_benchmark(name: str):
-        keys = [unnorm_key] if unnorm_key else [*candidates(name), None]
-        for key in keys:
-            if key in cache:
-                return cache[key]
-        reasons = []
-        for key in keys:
-            try:
-                cache[key] = LocalPolicy(Policy.from_checkpoint(checkpoint, unnorm_key=key))
-                return cache[key]
-            except PolicyInputError as err:
-                reasons.append(str(err))
-        raise EvalError(f"{checkpoint}: no statistics for {name}: " + "; ".join(reasons))
+        key = unnorm_key
+        if key is None:
+            matches = [k for k in candidates(name) if k in ckpt.statistics]
+            key = matches[0] if matches else (held[0] if len(held) == 1 else None)
+        if key is None:
+            raise EvalError(f"{checkpoint}: holds statistics of {held}, none of {list(candidates(name))} "
+                            f"for {name}; pass --unnorm-key")
+        if key not in cache:
+            cache[key] = LocalPolicy(Policy(ckpt.model, ckpt.config, ckpt.statistics, unnorm_key=key,
+                                            checkpoint=str(ckpt.path), step=int(ckpt.step)))
+        return cache[key]
 
     return for_benchmark
 
@@ -106,17 +114,20 @@ def _run_libero(args) -> int:
         tasks=tuple(args.tasks) if args.tasks is not None else None, trials=args.trials,
         num_steps_wait=args.num_steps_wait, max_steps=args.max_steps, videos=args.videos,
         unnorm_check=not args.no_unnorm_check)
-    if args.server:
-        connection = _connect(args)
-        policy_for_suite = lambda suite: connection  # noqa: E731  (the server holds one unnorm_key)
-    else:
-        connection = None
+    connections: list = []  # the server holds one unnorm_key: one connection serves every suite
+
+    def policy_for_suite(suite):  # connect on first use: the simulator starts while the server still compiles
+        if not connections:
+            connections.append(_connect(args))
+        return connections[0]
+
+    if args.checkpoint:
         policy_for_suite = _local_factory(args.checkpoint, args.unnorm_key, libero.unnorm_candidates)
     try:
         summary = libero.evaluate(policy_for_suite, config, args.out, label=_label(args),
                                   progress=not args.no_progress)
     finally:
-        if connection is not None:
+        for connection in connections:
             connection.close()
     print(libero.render_markdown(summary))
     print(f"results: {args.out}/results.json, {args.out}/results.md, {args.out}/episodes.jsonl")
