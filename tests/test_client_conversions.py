@@ -275,3 +275,26 @@ def test_gif_rollout_video(tmp_path):
     write_gif(str(tmp_path / "v" / "ep.gif"), frames, fps=20)
     with Image.open(tmp_path / "v" / "ep.gif") as gif:
         assert gif.n_frames == 3 and gif.size == (48, 46) and gif.info["duration"] == 50
+
+
+def test_eval_table_command(tmp_path, capsys):
+    from motionvla_jax.cli import main
+
+    R = results.EpisodeRecord
+    order = {"libero_spatial": ["a"], "libero_goal": ["c"]}
+    for name, wins in (("with", 3), ("without", 1)):
+        recs = [R("libero_spatial", "a", k, k < wins, 5) for k in range(4)] + [R("libero_goal", "c", 0, True, 5)]
+        results.write_json(str(tmp_path / f"{name}.json"), results.summarize(
+            recs, libero.PAPER_SUITES, order, benchmark="libero", extra={"label": name}))
+    out = tmp_path / "table.md"
+    assert main(["eval", "table", str(tmp_path / "with.json"), str(tmp_path / "without.json"),
+                 "--baseline", "1", "--out", str(out)]) == 0
+    rows = out.read_text().splitlines()
+    assert rows[2].startswith("| with | 75.0 [") and rows[2].endswith("| 87.5 | +25.0 |")
+    assert rows[3].startswith("| without | 25.0 [") and rows[3].endswith("| 62.5 | – |")
+    assert capsys.readouterr().out.strip() == out.read_text().strip()
+    (tmp_path / "simpler.json").write_text(json.dumps({"benchmark": "simpler", "columns": {}}))
+    assert main(["eval", "table", str(tmp_path / "with.json"), str(tmp_path / "simpler.json")]) == 2
+    assert "different benchmarks" in capsys.readouterr().err
+    assert main(["eval", "libero", "--server", "nohost", "--out", str(tmp_path / "x")]) == 2
+    assert "HOST:PORT" in capsys.readouterr().err

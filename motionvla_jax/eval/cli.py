@@ -114,6 +114,10 @@ def _run_libero(args) -> int:
         tasks=tuple(args.tasks) if args.tasks is not None else None, trials=args.trials,
         num_steps_wait=args.num_steps_wait, max_steps=args.max_steps, videos=args.videos,
         unnorm_check=not args.no_unnorm_check)
+    if args.server:
+        from motionvla_client.adapter import parse_address
+
+        parse_address(args.server)  # a malformed address fails now, not after the simulator has started
     connections: list = []  # the server holds one unnorm_key: one connection serves every suite
 
     def policy_for_suite(suite):  # connect on first use: the simulator starts while the server still compiles
