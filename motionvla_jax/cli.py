@@ -11,6 +11,7 @@ import argparse
 import importlib
 import os
 import sys
+import warnings
 
 # command group -> module that registers it
 GROUPS = {
@@ -22,6 +23,7 @@ GROUPS = {
     "sweep": "motionvla_jax.train.sweep",
     "plot": "motionvla_jax.train.plot",
     "sim": "motionvla_jax.sim.cli",
+    "serve": "motionvla_jax.policy.cli",
 }
 
 
@@ -63,12 +65,27 @@ def error_line(err: BaseException) -> str | None:
     return None
 
 
+def _one_line_warnings(prefix: str):
+    """A ``warnings.showwarning`` that prints our own warnings (a cast, a fallback) as one line, without the
+    source line Python adds; other warnings go to the one it replaces."""
+    previous = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if category.__module__.startswith("motionvla_jax"):
+            print(f"{prefix}: warning: {message}", file=file or sys.stderr)
+        else:
+            previous(message, category, filename, lineno, file, line)
+
+    return show
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     only = argv[0] if argv and argv[0] in GROUPS else None
     parser = build_parser(only)
     args = parser.parse_args(argv)
     prefix = f"motionvla {args.group}" + (f" {args.command}" if getattr(args, "command", None) else "")
+    previous, warnings.showwarning = warnings.showwarning, _one_line_warnings(prefix)
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
@@ -84,6 +101,8 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         print(f"{prefix}: error: {' '.join(line.split())}", file=sys.stderr)
         return 2
+    finally:
+        warnings.showwarning = previous
 
 
 if __name__ == "__main__":

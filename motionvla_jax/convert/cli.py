@@ -33,7 +33,7 @@ def register(subparsers) -> None:
     imp.set_defaults(func=_import_hf)
 
     ver = commands.add_parser("verify", help="compare our forward pass with transformers on random inputs")
-    ver.add_argument("hf_dir")
+    ver.add_argument("hf_dir", help="HF checkpoint directory (config.json + safetensors) to compare against")
     ver.add_argument("--tol", type=float, default=None, help="max abs difference allowed (default: per kind)")
     ver.add_argument("--seed", type=int, default=0)
     ver.set_defaults(func=_verify)

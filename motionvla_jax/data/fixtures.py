@@ -8,8 +8,10 @@ check. ``write_fixture`` returns the latent truth alongside the path.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import io
+import json
 import shutil
 import tempfile
 from collections.abc import Callable
@@ -17,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from motionvla_jax import atomic
 from motionvla_jax.data import registry
 from motionvla_jax.data import transforms as tr
 from motionvla_jax.data.schemas import RAW_SCHEMAS, RAW_SPLITS
@@ -286,16 +289,31 @@ def write_fixture(name: str, data_dir: str | Path, *, num_episodes: int = 3, see
         truth[split] = [make_latent(rng, int(rng.integers(lo, hi + 1))) for _ in range(count)]
         episodes[split] = [make_episode(name, e, latent, rng) for e, latent in enumerate(truth[split])]
     final = Path(data_dir) / name / spec.versions[0]
-    if final.exists():
+    if (final / "dataset_info.json").exists():
         raise ValueError(f"write_fixture({name!r}): {final} already exists")
+    if final.exists():  # no dataset_info.json: what an interrupted older writer left; rebuilt from scratch
+        shutil.rmtree(final) if final.is_dir() else final.unlink()
     with tempfile.TemporaryDirectory(prefix="motionvla_fixture_") as scratch:
         written = _prepare_array_record(name, spec.versions[0], episodes, Path(scratch))
-        final.parent.mkdir(parents=True, exist_ok=True)
-        if file_format == "array_record":
-            shutil.copytree(written, final)
-        else:
-            _to_tfrecord(written, final, name, splits, num_shards)
+        # Built beside the target and renamed into place: a kill leaves no directory that looks finished.
+        with atomic.atomic_dir(final) as work:
+            if file_format == "array_record":
+                shutil.copytree(written, work, dirs_exist_ok=True)
+                _match_release_metadata(work)
+            else:
+                _to_tfrecord(written, work, name, splits, num_shards)
+                _match_release_metadata(work)
     return Fixture(final, name, file_format, truth)
+
+
+def _match_release_metadata(dataset_dir: Path) -> None:
+    """Drop ``disableShuffling`` from ``dataset_info.json``: real releases do not set it, and loaders such as
+    OpenVLA's dlimp refuse datasets that do (they need ``interleave_cycle_length != 1``). The fixture is built with
+    shuffling disabled only so its record order equals generation order; readers never depend on that flag."""
+    path = dataset_dir / "dataset_info.json"
+    info = json.loads(path.read_text())
+    if info.pop("disableShuffling", None) is not None:
+        atomic.write_text(path, json.dumps(info, indent=2))
 
 
 def write_episodes(name: str, version: str, episodes: dict[str, list[dict]], data_dir: str | Path, *,
@@ -309,8 +327,9 @@ def write_episodes(name: str, version: str, episodes: dict[str, list[dict]], dat
     with tempfile.TemporaryDirectory(prefix="motionvla_rlds_") as scratch:
         written = _prepare_array_record(name, version, episodes, Path(scratch), schema=schema,
                                         description=description)
-        final.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copytree(written, final)
+        with atomic.atomic_dir(final) as work:  # renamed into place when complete
+            shutil.copytree(written, work, dirs_exist_ok=True)
+            _match_release_metadata(work)
     return final
 
 
@@ -342,8 +361,24 @@ def _prepare_array_record(name: str, version: str, episodes: dict[str, list[dict
 
         FixtureBuilder.name = name
     builder = FixtureBuilder(data_dir=str(scratch / "data"), file_format="array_record")
-    builder.download_and_prepare(download_dir=str(scratch / "downloads"))
+    with _quiet_tfds():
+        builder.download_and_prepare(download_dir=str(scratch / "downloads"))
     return Path(builder.data_dir)
+
+
+@contextlib.contextmanager
+def _quiet_tfds():
+    """No "Downloading and preparing dataset ..." banner and no tqdm bars from tfds while a fixture is written
+    (nothing is downloaded; the banner and bars only confuse). tfds' progress switch is restored afterwards."""
+    from tensorflow_datasets.core.utils import tqdm_utils
+
+    active = getattr(tqdm_utils, "_active", True)
+    tqdm_utils.display_progress_bar(False)
+    try:
+        with contextlib.redirect_stdout(io.StringIO()):
+            yield
+    finally:
+        tqdm_utils.display_progress_bar(active)
 
 
 def _to_tfrecord(src: Path, dst: Path, name: str, splits: tuple[str, ...], num_shards: int) -> None:
@@ -353,7 +388,7 @@ def _to_tfrecord(src: Path, dst: Path, name: str, splits: tuple[str, ...], num_s
     from motionvla_jax.data.convert_format import rewrite_dataset_info, write_tfrecord_shards
 
     builder = tfds.builder_from_directory(str(src))
-    dst.mkdir(parents=True)
+    dst.mkdir(parents=True, exist_ok=True)
     lengths = {}
     for split in splits:
         records = []
