@@ -227,7 +227,16 @@ class Policy:
         except PromptError as err:
             raise PolicyInputError(f"{field}: {err}") from None
 
-    def _check_motion(self, motion, row: int | None) -> str | None:
+    def checked_prompt(self, instruction: str, motion: str | None = None, *, field: str = "instruction") -> np.ndarray:
+        """``prompt_ids`` that also fit this policy's static ``prompt_len``."""
+        ids = self.prompt_ids(instruction, motion, field=field)
+        if len(ids) > self.prompt_len:
+            raise PolicyInputError(f"{field}: the prompt has {len(ids)} tokens, more than this policy's "
+                                   f"prompt_len={self.prompt_len}")
+        return ids
+
+    def check_motion(self, motion, row: int | None = None) -> str | None:
+        """The motion override if valid for this checkpoint (None for no override); else ``PolicyInputError``."""
         where = "motion" if row is None else f"motions[{row}]"
         if motion is None or (isinstance(motion, str) and motion == ""):
             return None
@@ -244,7 +253,7 @@ class Policy:
     def infer(self, image, instruction: str, *, motion: str | None = None,
               temperature: float | None = None) -> PolicyResult:
         """One control step. ``motion``: a motion phrase to condition the action on (generation of motion skipped)."""
-        motion = self._check_motion(motion, None)
+        motion = self.check_motion(motion, None)
         return self._run([image], [instruction], [motion], temperature, single=True).row(0)
 
     def infer_batch(self, images, instructions: Sequence[str], motions: Sequence[str | None] | None = None, *,
@@ -259,7 +268,7 @@ class Policy:
             motions = [None] * batch
         if len(motions) != batch:
             raise PolicyInputError(f"motions ({len(motions)}) must have one entry (text or None) per image ({batch})")
-        motions = [self._check_motion(m, b) for b, m in enumerate(motions)]
+        motions = [self.check_motion(m, b) for b, m in enumerate(motions)]
         return self._run(images, list(instructions), motions, temperature, single=False)
 
     def _run(self, images, instructions, motions, temperature, *, single: bool) -> BatchResult:
@@ -274,10 +283,7 @@ class Policy:
         lengths = np.zeros(batch, np.int32)
         starts = np.zeros(batch, np.int32)
         for b, (instruction, motion) in enumerate(zip(instructions, motions)):
-            ids = self.prompt_ids(instruction, motion, field="instruction" if single else f"instructions[{b}]")
-            if len(ids) > self.prompt_len:
-                raise PolicyInputError(f"{'instruction' if single else f'instructions[{b}]'}: the prompt has "
-                                       f"{len(ids)} tokens, more than this policy's prompt_len={self.prompt_len}")
+            ids = self.checked_prompt(instruction, motion, field="instruction" if single else f"instructions[{b}]")
             tokens[b, : len(ids)] = ids
             lengths[b] = len(ids)
             starts[b] = self.grammar.action_start if motion is not None or not self.generates_motion \
