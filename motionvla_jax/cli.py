@@ -24,6 +24,7 @@ GROUPS = {
     "plot": "motionvla_jax.train.plot",
     "sim": "motionvla_jax.sim.cli",
     "serve": "motionvla_jax.policy.cli",
+    "analyze": "motionvla_jax.analysis.cli",
 }
 
 
