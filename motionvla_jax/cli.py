@@ -23,6 +23,8 @@ GROUPS = {
     "sweep": "motionvla_jax.train.sweep",
     "plot": "motionvla_jax.train.plot",
     "sim": "motionvla_jax.sim.cli",
+    "experiment": "motionvla_jax.experiment.cli",
+    "demo": "motionvla_jax.experiment.demo_cli",
     "serve": "motionvla_jax.policy.cli",
     "analyze": "motionvla_jax.analysis.cli",
 }

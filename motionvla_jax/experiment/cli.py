@@ -1,0 +1,54 @@
+"""`motionvla experiment metaworld [--quick|--full|--ci] --out OUT` and `motionvla demo --out OUT` (= --quick).
+
+Imports nothing heavy at module level: jax, metaworld and the training room load when the command runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser("experiment", help="the paper's with/without-motion experiment in a simulator")
+    commands = parser.add_subparsers(dest="command", required=True)
+    mw = commands.add_parser("metaworld", help="Meta-World: data -> stage 1/2 training per arm -> closed-loop "
+                                               "success table, plots and results.json")
+    modes = mw.add_mutually_exclusive_group()
+    for mode, text in (("quick", "a few minutes on 2 cores (default; what `motionvla demo` runs)"),
+                       ("full", "the real measurement, about an hour on 2 cores"),
+                       ("ci", "seconds of training: checks the whole path, numbers mean nothing")):
+        modes.add_argument(f"--{mode}", dest="mode", action="store_const", const=mode, help=text)
+    _common(mw)
+    mw.set_defaults(func=run, mode="quick")
+
+
+def register_demo(subparsers) -> None:
+    parser = subparsers.add_parser("demo", help="the quick Meta-World experiment (README's main job): generate "
+                                                "data, train the tiny model, evaluate, print the table")
+    _common(parser)
+    parser.set_defaults(func=run, mode="quick", command=None)
+
+
+def _common(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, help="output directory (reused: a rerun resumes)")
+    parser.add_argument("--steps", type=int, help="override the stage-2 steps (and stage-1 steps) of the mode")
+    parser.add_argument("--eval-episodes", type=int, help="override the closed-loop initial states per task")
+    parser.add_argument("--no-server", action="store_true", help="evaluate every arm in process (no websocket arm)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported
+    from motionvla_jax.experiment import metaworld
+
+    config = metaworld.preset(args.mode)
+    if args.steps:
+        config = config.replace(stage1_steps=args.steps, stage2_steps=args.steps)
+    if args.eval_episodes:
+        config = config.replace(eval_episodes=args.eval_episodes)
+    if args.no_server:
+        config = config.replace(server_arm=None)
+    metaworld.run(config, args.out, progress=not args.no_progress,
+                  compile_cache=os.path.join(os.path.abspath(args.out), ".jax_cache"))
+    return 0
