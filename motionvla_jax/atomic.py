@@ -1,4 +1,5 @@
-"""Atomic writes (temp file + rename) for every file a reader trusts, and output errors that name the path.
+"""Atomic writes (temp file + rename) for every file a reader trusts, output errors that name the path, and the
+one checked JSON read.
 
 A kill (or a full disk) in the middle of a plain ``write_text`` leaves half a file that the next reader trusts;
 writing beside the target under a name unique to this writer and renaming it over the target means a reader sees
@@ -6,14 +7,16 @@ the old file or the whole new one, never a mix. Directories work the same way: `
 sibling ``NAME.partial-PID-XXXX`` and renames it into place when done, so a half-written output directory is never
 mistaken for a finished one (``remove_stale_partials`` clears what a killed writer left behind).
 
-This module is a leaf (standard library only): every room that writes output files uses it, including ``motion``
-and ``convert``, which import nothing of ``data``.
+``read_json`` is the other half: a JSON file a reader needs is either the object it expects or one error naming
+the file. This module is a leaf (standard library only): every room that writes output files uses it, including
+``motion`` and ``convert``, which import nothing of ``data``.
 """
 
 from __future__ import annotations
 
 import contextlib
 import errno
+import json
 import os
 import shutil
 import uuid
@@ -21,6 +24,22 @@ from collections.abc import Iterator
 from pathlib import Path
 
 PARTIAL_TAG = ".partial-"
+
+
+def read_json(path: str | os.PathLike, *, expect: type | None = dict, error: type[Exception] = ValueError):
+    """The content of JSON file ``path``; a missing file is ``FileNotFoundError``, invalid JSON or (with
+    ``expect``) another top-level type is one ``error`` naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    try:
+        content = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise error(f"{path}: not valid JSON ({err})") from None
+    if expect is not None and not isinstance(content, expect):
+        raise error(f"{path}: expected a JSON {'object' if expect is dict else expect.__name__}, got "
+                    f"{type(content).__name__}")
+    return content
 
 
 class OutputError(OSError):
@@ -33,9 +52,31 @@ class OutputError(OSError):
 def output_error(path: str | os.PathLike, err: OSError) -> OutputError:
     """``OutputError`` for ``path`` from the ``OSError`` a write raised (a full disk names no file by itself)."""
     reason = err.strerror or str(err)
+    if err.errno in (errno.EEXIST, errno.ENOTDIR):
+        blocker = _file_in_the_way(Path(path))
+        if blocker is not None:
+            reason = f"{blocker} is a file, not a directory"
     out = OutputError(f"cannot write {os.fspath(path)}: {reason}")
     out.errno, out.strerror, out.filename = err.errno, reason, os.fspath(path)
     return out
+
+
+def _file_in_the_way(path: Path) -> Path | None:
+    """The nearest existing ancestor of ``path`` (or ``path`` itself) that is not a directory, if any."""
+    for candidate in (path, *path.parents):
+        if candidate.exists() or candidate.is_symlink():
+            return None if candidate.is_dir() else candidate
+    return None
+
+
+def ensure_dir(path: str | os.PathLike) -> Path:
+    """``mkdir -p`` for an output directory; a failure is an ``OutputError`` naming the path and why."""
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise output_error(path, err) from None
+    return path
 
 
 def temp_path(target: Path, suffix: str = "") -> Path:

@@ -152,7 +152,7 @@ def test_damaged_inputs_are_one_line_naming_the_file(tmp_path, capsys):
     (tmp_path / "bad.json").write_text("{not json")
     one_line_error(capsys, "motion", "label", SAMPLE, "--stats", tmp_path / "bad.json", "--out",
                    tmp_path / "x.jsonl", names=("bad.json", "JSON"))
-    with pytest.raises(ValueError, match=r"bad.json: not a valid JSON statistics file"):
+    with pytest.raises(ValueError, match=r"bad.json: not valid JSON"):
         stats.load_dataset_statistics(tmp_path / "bad.json")
     (tmp_path / "nonnum.json").write_text(json.dumps({NAME: {"action": {k: ["x"] * 7 for k in
                                                                         ("q01", "q99", "min", "max", "mask")}}}))
@@ -346,7 +346,8 @@ def test_first_use_messages_and_help(tfrecord_dir, tmp_path, capsys):
     code, out, err = run_cli(capsys, "data", "fixture", "viola", "--data-dir", tmp_path / "fx", "--episodes", 1)
     assert code == 0 and "Downloading" not in out + err and "%|" not in out + err
     for argv, options in ((["motion", "plot"], ["--episode"]), (["motion", "label"], ["--method"]),
-                          (["data", "inspect"], ["--stage", "--split", "--seq-len"]), (["convert", "verify"], ["hf_dir"]),
+                          (["data", "inspect"], ["--stage", "--split", "--seq-len"]),
+                          (["convert", "verify"], ["hf_dir"]),
                           (["data", "fixture"], ["--format", "--seed"]), (["data", "stats"], ["--out"])):
         for option in options:
             assert _help_of(argv, option), (argv, option)

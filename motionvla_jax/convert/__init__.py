@@ -91,6 +91,17 @@ def save_converted(out_dir: str | os.PathLike, kind: str, config: Any, state: An
     return out_dir
 
 
+def read_converted_config(config_path: str) -> dict:
+    """``model_config.json`` of a converted checkpoint: an object with ``kind`` and ``config``; else one
+    ``ValueError`` naming the file."""
+    from motionvla_jax.atomic import read_json
+
+    meta = read_json(config_path)
+    if not isinstance(meta.get("config"), dict) or "kind" not in meta:
+        raise ValueError(f"{config_path}: expected an object with 'kind' and 'config' (written by import-hf)")
+    return meta
+
+
 def load_converted(out_dir: str | os.PathLike, abstract_state: Any | None = None) -> tuple[str, dict, Any]:
     """``(kind, config dict, params)`` from ``save_converted``'s directory.
 
@@ -105,13 +116,18 @@ def load_converted(out_dir: str | os.PathLike, abstract_state: Any | None = None
     config_path = os.path.join(out_dir, CONFIG_FILE)
     if not os.path.exists(config_path):
         raise FileNotFoundError(f"{config_path} not found (not a converted checkpoint)")
-    with open(config_path) as fh:
-        meta = json.load(fh)
+    meta = read_converted_config(config_path)
     checkpointer = ocp.StandardCheckpointer()
     params_dir = os.path.join(out_dir, PARAMS_DIR)
-    if abstract_state is None:
-        return meta["kind"], meta["config"], checkpointer.restore(params_dir)
-    restored = checkpointer.restore(params_dir, nnx.to_pure_dict(abstract_state))
+    try:
+        if abstract_state is None:
+            return meta["kind"], meta["config"], checkpointer.restore(params_dir)
+        restored = checkpointer.restore(params_dir, nnx.to_pure_dict(abstract_state))
+    except (ValueError, OSError):
+        raise
+    except Exception as err:  # noqa: BLE001 - orbax/tensorstore errors for damaged or missing arrays
+        raise ValueError(f"{params_dir}: cannot restore the params ({type(err).__name__}: "
+                         f"{str(err).splitlines()[0][:300] if str(err) else ''})") from None
     state = jax.tree.map(lambda x: x, abstract_state)  # a fresh State, so the caller's target stays abstract
     nnx.replace_by_pure_dict(state, restored)
     return meta["kind"], meta["config"], state

@@ -95,11 +95,15 @@ def _export_hf(args: argparse.Namespace) -> int:
     config_path = os.path.join(args.ckpt_dir, "model_config.json")
     if not os.path.exists(config_path):
         raise FileNotFoundError(f"{config_path} not found (not an import-hf output)")
-    with open(config_path) as fh:
-        meta = json.load(fh)
+    from motionvla_jax.convert import read_converted_config
+
+    meta = read_converted_config(config_path)
     if meta.get("kind") != "qwen2":
         raise ValueError(f"{config_path}: export-hf supports qwen2 checkpoints, this one is {meta.get('kind')!r}")
-    cfg = QwenConfig.from_dict(meta["config"])
+    try:
+        cfg = QwenConfig.from_dict(meta["config"])
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{config_path}: 'config' is not a valid qwen2 config ({err})") from None
     _, _, state = load_converted(args.ckpt_dir, abstract_state(cfg))
     shard = None if args.max_shard_mb is None else int(args.max_shard_mb * 2**20)
     files = export_hf(cfg, state, args.out, max_shard_bytes=shard)

@@ -50,11 +50,7 @@ class SafetensorsReader:
 
     def _read_index(self, index_path: str) -> dict[str, str]:
         """The index's ``weight_map`` {tensor: shard file}, each shard a plain file name inside ``hf_dir``."""
-        try:
-            with open(index_path, encoding="utf-8") as fh:
-                index = json.load(fh)
-        except (UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise CheckpointFormatError(f"{index_path}: not a safetensors index ({err})") from None
+        index = atomic.read_json(index_path, expect=None, error=CheckpointFormatError)
         weight_map = index.get("weight_map") if isinstance(index, dict) else None
         if not isinstance(weight_map, dict):
             raise CheckpointFormatError(f"{index_path}: 'weight_map' must be an object {{tensor name: shard file}}, "

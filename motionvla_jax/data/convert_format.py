@@ -16,7 +16,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from motionvla_jax import atomic
-from motionvla_jax.data.sources import TFRecordShards, scan_tfrecord, tfrecord_frame
+from motionvla_jax.data.sources import TFRecordShards, open_builder, scan_tfrecord, tfrecord_frame
 
 FORMAT_SUFFIX = {"array_record": "array_record", "tfrecord": "tfrecord"}
 
@@ -31,7 +31,7 @@ def rewrite_dataset_info(src_dir: Path, dst_dir: Path, file_format: str, shard_l
     Both are written atomically: readers trust them, and ``dataset_info.json`` is what marks a directory as a
     prepared dataset.
     """
-    info = read_json(src_dir / "dataset_info.json")
+    info = atomic.read_json(src_dir / "dataset_info.json")
     info["fileFormat"] = file_format
     for split in info.get("splits", []):
         if split["name"] in shard_lengths:
@@ -41,14 +41,6 @@ def rewrite_dataset_info(src_dir: Path, dst_dir: Path, file_format: str, shard_l
     if src_dir.resolve() != dst_dir.resolve():
         atomic.write_bytes(dst_dir / "features.json", (src_dir / "features.json").read_bytes())
     atomic.write_text(dst_dir / "dataset_info.json", json.dumps(info, indent=2))
-
-
-def read_json(path: Path):
-    """A JSON file's content; a damaged one is one ``ValueError`` naming it."""
-    try:
-        return json.loads(Path(path).read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ValueError(f"{path}: not valid JSON ({err})") from None
 
 
 def prepare_output_dir(dst: Path, *, stream=None) -> None:
@@ -99,14 +91,12 @@ def convert_tfrecord_to_array_record(src_dir: str | os.PathLike, dst_dir: str | 
     from array_record.python.array_record_module import ArrayRecordWriter
 
     src, dst = Path(src_dir), Path(dst_dir)
-    info = read_json(src / "dataset_info.json")
+    info = atomic.read_json(src / "dataset_info.json")
     source_format = info.get("fileFormat", "tfrecord")  # older releases omit it; tfrecord was the only format
     if source_format != "tfrecord":
         raise ValueError(f"{src}: fileFormat is {source_format!r}; convert reads tfrecord datasets")
     prepare_output_dir(dst, stream=stream)
-    import tensorflow_datasets as tfds
-
-    builder = tfds.builder_from_directory(str(src))
+    builder = open_builder(src)
     name = builder.info.name
     splits = {s: [str(p) for p in builder.info.splits[s].filepaths] for s in builder.info.splits}
     total = sum(len(scan_tfrecord(p)) for paths in splits.values() for p in paths)

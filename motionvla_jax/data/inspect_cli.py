@@ -48,11 +48,9 @@ def decoded_runs(tokenizer, tokens, loss_mask) -> list[tuple[str, bool]]:
 
 
 def run_inspect(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from PIL import Image
 
-    from motionvla_jax import motion
+    from motionvla_jax import atomic, motion
     from motionvla_jax.data import pipeline
     from motionvla_jax.tokens import ActionTokenizer, load_qwen_tokenizer
 
@@ -65,8 +63,7 @@ def run_inspect(args: argparse.Namespace) -> int:
     pipe = pipeline.build_pipeline(config, process_index=0, process_count=1)
     tokenizer = load_qwen_tokenizer(config.tokenizer_path)
     actions = ActionTokenizer()
-    out_dir = Path(args.out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = atomic.ensure_dir(args.out_dir)
     it = iter(pipe)
     position = 0
     for i in range(args.num_samples):
@@ -80,7 +77,8 @@ def run_inspect(args: argparse.Namespace) -> int:
         n = int(batch.lengths[0])
         tokens, mask = batch.tokens[0, :n], batch.loss_mask[0, :n]
         image_path = out_dir / f"{args.name}_{i}.png"
-        Image.fromarray(batch.images[0]).save(image_path)
+        with atomic.atomic_path(image_path, ".png") as tmp:
+            Image.fromarray(batch.images[0]).save(tmp, format="PNG")
         action_ids = tokens[actions.is_action(tokens)]
         print(f"--- sample {i}: dataset {args.name}, episode {episode}, step {step}, {n}/{config.seq_len} tokens, "
               f"{int(mask.sum())} targets")

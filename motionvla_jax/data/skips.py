@@ -1,8 +1,8 @@
 """Counting of skipped bad data, per dataset and per reason, with the counts in the logs.
 
 Bad content is found in two places: while the index is built (records that fail their checksum, empty episodes,
-non-finite or overflowing actions, missing instructions: the whole episode leaves the index) and while a record is loaded in a worker (undecodable images,
-prompts longer than the sequence, episodes the motion labeler rejects).
+non-finite or overflowing actions, missing instructions: the whole episode leaves the index) and while a record
+is loaded in a worker (undecodable images, prompts longer than the sequence, episodes the motion labeler rejects).
 Workers cannot share a counter with the main process, so a worker reports its skips as a dense int array
 ``[num_datasets, len(REASONS)]`` riding along with the next good record; ``SkipCounter.add_dense`` folds it in.
 """

@@ -154,6 +154,43 @@ def tfrecord_frame(data: bytes) -> bytes:
     return header + struct.pack("<I", masked_crc32c(header)) + data + struct.pack("<I", masked_crc32c(data))
 
 
+class DatasetMetadataError(ValueError):
+    """A prepared dataset directory whose ``dataset_info.json`` or ``features.json`` cannot be read."""
+
+
+def open_builder(path: Path):
+    """``tfds.builder_from_directory``, with a damaged ``dataset_info.json``/``features.json`` named in one
+    ``DatasetMetadataError`` instead of tfds' own exception types."""
+    import tensorflow_datasets as tfds
+
+    from motionvla_jax import atomic
+
+    for name in ("dataset_info.json", "features.json"):
+        file = Path(path) / name
+        if not file.is_file():
+            raise DatasetNotFoundError(f"{file}: missing (not a prepared tfds dataset directory)")
+        atomic.read_json(file, error=DatasetMetadataError)
+    try:
+        return tfds.builder_from_directory(str(path))
+    except Exception as err:  # noqa: BLE001 - tfds raises ParseError, ValueError, KeyError, ... for bad metadata
+        raise DatasetMetadataError(f"{path}: cannot read the dataset's dataset_info.json/features.json "
+                                   f"({type(err).__name__}: {err})") from None
+
+
+def _shard_files(split_info) -> list[tuple[str, int, int]]:
+    """(file, first record, end) of each shard of one split, from its shard lengths."""
+    try:
+        paths = [str(p) for p in split_info.filepaths]
+        lengths = [int(n) for n in split_info.shard_lengths]
+    except Exception:  # noqa: BLE001 - only used to name a file in an error message
+        return []
+    out, start = [], 0
+    for path, length in zip(paths, lengths):
+        out.append((path, start, start + length))
+        start += length
+    return out
+
+
 class EpisodeSource(Sequence):
     """Raw episodes of one prepared tfds dataset directory (``.../NAME/VERSION``), ``split`` or ``"all"`` splits.
 
@@ -170,9 +207,7 @@ class EpisodeSource(Sequence):
         self._open()
 
     def _open(self, tfrecord_parts: list[TFRecordShards] | None = None) -> None:
-        import tensorflow_datasets as tfds
-
-        builder = tfds.builder_from_directory(str(self.path))
+        builder = open_builder(self.path)
         self.info = builder.info
         self.name = builder.info.name
         self.file_format = builder.info.file_format.value
@@ -181,6 +216,7 @@ class EpisodeSource(Sequence):
         missing = [s for s in splits if s not in builder.info.splits]
         if missing:
             raise DatasetNotFoundError(f"{self.path}: no split {missing[0]!r}; available: {available}")
+        self._split_files = [_shard_files(builder.info.splits[s]) for s in splits]
         self._features = builder.info.features
         self._decoders = _image_skip_decoders(self._features)
         if self.file_format == "array_record":
@@ -222,7 +258,14 @@ class EpisodeSource(Sequence):
             raise
         except Exception as err:  # a corrupt record: say which one instead of a parser traceback
             raise CorruptRecordError(f"cannot read record: {type(err).__name__}: {err}", dataset=self.name,
-                                     episode=index, field="record", file=str(self.path)) from None
+                                     episode=index, field="record", file=self._file_of(part, local)) from None
+
+    def _file_of(self, part: int, local: int) -> str:
+        """The shard file that holds record ``local`` of split part ``part`` (the directory if unknown)."""
+        for path, start, end in self._split_files[part]:
+            if start <= local < end:
+                return path
+        return str(self.path)
 
     def raw_record(self, index: int) -> bytes:
         """The serialized tf.train.Example of one episode (TFRecord sources only)."""

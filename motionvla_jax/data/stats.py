@@ -165,15 +165,7 @@ def load_dataset_statistics(path: str | os.PathLike) -> dict[str, dict]:
     path = Path(path)
     if path.is_dir():
         path = path / "dataset_statistics.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such statistics file")
-    try:
-        statistics = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ValueError(f"{path}: not a valid JSON statistics file ({err})") from None
-    if not isinstance(statistics, dict):
-        raise ValueError(f"{path}: expected a JSON object {{dataset name: statistics}}, got "
-                         f"{type(statistics).__name__}")
+    statistics = atomic.read_json(path)
     for name, entry in statistics.items():
         _check_entry(entry, path, name)
     return statistics
