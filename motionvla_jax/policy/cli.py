@@ -29,8 +29,11 @@ def register(subparsers) -> None:
     parser.set_defaults(func=_serve)
 
 
-def _serve(args) -> int:
+def start_server(args):
+    """Loads the checkpoint, compiles the step, starts serving in a background thread; returns the server."""
     import logging
+
+    import numpy as np
 
     from motionvla_jax.policy.policy import Policy
     from motionvla_jax.policy.server import PolicyServer, ServerConfig
@@ -41,15 +44,19 @@ def _serve(args) -> int:
     policy = Policy.from_checkpoint(args.checkpoint, unnorm_key=args.unnorm_key, step=args.step,
                                     temperature=args.temperature, seed=args.seed)
     server = PolicyServer(policy, config)
-    import numpy as np
-
     # Compile before the first client arrives (the batch shape the server will use).
     blank = np.zeros((policy.image_size, policy.image_size, 3), np.uint8)
     policy.infer_batch([blank] * args.max_batch, ["pick up the object"] * args.max_batch)
+    server.start()
     print(f"motionvla serve: {policy.checkpoint} (stage {policy.stage}, unnorm_key {policy.unnorm_key}) on "
-          f"ws://{args.host}:{args.port}", flush=True)
+          f"ws://{args.host}:{server.port}", flush=True)
+    return server
+
+
+def _serve(args) -> int:
+    server = start_server(args)
     try:
-        server.serve_forever()
+        server.wait()
     except KeyboardInterrupt:
-        pass
+        server.stop()
     return 0

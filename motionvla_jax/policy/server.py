@@ -89,6 +89,11 @@ class PolicyServer:
     def serve_forever(self) -> None:
         asyncio.run(self._main())
 
+    def wait(self) -> None:
+        """Blocks until a started server stops."""
+        while self._thread is not None and self._thread.is_alive():
+            self._thread.join(0.5)
+
     def __enter__(self) -> PolicyServer:
         return self.start()
 
