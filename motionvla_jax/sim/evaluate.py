@@ -71,7 +71,7 @@ class Episode:
     states: np.ndarray  # float32 [steps + 1, 8] hand states before each step and after the last
     frames: list[np.ndarray] | None  # uint8 frames the policy saw (kept episodes only)
     seconds: float
-    infer_seconds: float
+    infer_ms: list[float]  # per policy call
 
 
 @dataclasses.dataclass
@@ -120,7 +120,7 @@ def run_episode(env: mw.MetaWorldEnv, init: mw.InitialState, policy, *, max_step
     env.reset(init)
     instruction = mw.TASKS[env.task]
     motions, actions, states, frames = [], [], [env.hand_state()], []
-    infer_s, success = 0.0, False
+    infer_ms, success = [], False
     for _ in range(max_steps):
         image = env.render()
         if jpeg:  # the training images went through the dataset's JPEG encoding
@@ -129,7 +129,7 @@ def run_episode(env: mw.MetaWorldEnv, init: mw.InitialState, policy, *, max_step
             frames.append(image)
         t0 = time.perf_counter()
         result = policy.infer(image, instruction)
-        infer_s += time.perf_counter() - t0
+        infer_ms.append(1000 * (time.perf_counter() - t0))
         action = np.asarray(result.action, np.float32).reshape(-1)
         motions.append(str(getattr(result, "motion", "") or ""))
         actions.append(action)
@@ -138,7 +138,7 @@ def run_episode(env: mw.MetaWorldEnv, init: mw.InitialState, policy, *, max_step
         if success or env.done:
             break
     return Episode(env.task, init.label, success, len(actions), motions, np.stack(actions), np.stack(states),
-                   frames if keep_frames else None, time.perf_counter() - start, infer_s)
+                   frames if keep_frames else None, time.perf_counter() - start, infer_ms)
 
 
 def evaluate(policy, config: EvalConfig, *, progress: bool = True, desc: str = "closed loop") -> EvalResult:
@@ -210,9 +210,8 @@ class MetaWorldEvaluator:
             if agreement is not None:
                 yield "motion/agreement_exact", agreement["exact"]
                 yield "motion/agreement_per_axis", agreement["per_axis"]
-        steps = [e.steps for t in result.tasks.values() for e in t.episodes]
-        infer = sum(e.infer_seconds for t in result.tasks.values() for e in t.episodes)
-        yield "infer_ms_per_step", 1000 * infer / max(1, sum(steps))
+        calls = [ms for t in result.tasks.values() for e in t.episodes for ms in e.infer_ms]
+        yield "infer_ms_per_step", float(np.median(calls))  # the median: the first call also compiles
 
 
 def load_policy(checkpoint: str):

@@ -1,0 +1,58 @@
+"""The Meta-World experiment end to end at CI size: data for 2 tasks, a few steps of each stage for every arm, one
+closed-loop episode per arm, the table, results.json and every plot written. The numbers mean nothing here; the
+path (real simulator -> RLDS -> labels -> train() -> Policy -> closed loop -> report) is what is checked."""
+
+import json
+import os
+
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported
+pytest.importorskip("metaworld")
+
+from motionvla_jax.experiment import metaworld as exp  # noqa: E402
+
+
+def test_config_validation_names_the_setting():
+    with pytest.raises(exp.ExperimentError, match="action_only"):
+        exp.preset("ci").replace(arms=("motion_pretrain",))
+    with pytest.raises(exp.ExperimentError, match="server_arm"):
+        exp.preset("ci").replace(server_arm="raw_motion")
+    with pytest.raises(exp.ExperimentError, match="stage2_steps"):
+        exp.preset("ci").replace(stage2_steps=0)
+    with pytest.raises(exp.ExperimentError, match="unknown experiment mode"):
+        exp.preset("huge")
+    # every arm gets the same stage-2 budget; motion_pretrain starts from stage 1
+    config = exp.preset("full")
+    plan = exp.stage_plan(config, exp.Layout(__import__("pathlib").Path("/x")))
+    stage2 = {name: cfg for name, cfg, _ in plan if name in config.arms}
+    assert {cfg.steps for cfg in stage2.values()} == {config.stage2_steps}
+    assert stage2["motion_pretrain"].init.checkpoint.endswith("stage1_adaptive")
+    assert stage2["raw_motion"].init.checkpoint.endswith("stage1_fixed")
+    assert stage2["from_scratch"].init.kind == stage2["action_only"].init.kind == "random"
+    assert stage2["action_only"].data.stage == "action_only"
+    assert [cfg.data.motion_method for name, cfg, _ in plan if name == "stage1_fixed"] == ["fixed"]
+
+
+@pytest.mark.slow
+def test_ci_experiment_writes_table_results_and_plots(tmp_path):
+    config = exp.preset("ci").replace(server_arm="action_only")  # the websocket arm too
+    results = exp.run(config, tmp_path, progress=False, compile_cache=str(tmp_path / "jax_cache"), log=lambda _: None)
+    on_disk = json.loads((tmp_path / "results.json").read_text())
+    assert on_disk["arms"].keys() == {"motion_pretrain", "from_scratch", "action_only"} == results["arms"].keys()
+    task = config.target_tasks[0]
+    for arm, r in on_disk["arms"].items():
+        cell = r["tasks"][task]
+        assert cell["episodes"] == 1 and cell["success"] in (0.0, 1.0)
+        assert 0 <= cell["ci95"][0] <= cell["success"] <= cell["ci95"][1] <= 1
+        assert r["average"] == cell["success"] and r["train"]["steps"] == config.stage2_steps
+    assert on_disk["arms"]["action_only"]["evaluated_via"] == "server"
+    assert on_disk["arms"]["from_scratch"]["evaluated_via"] == "in-process"
+    assert on_disk["arms"]["action_only"]["motion"]["heldout"] is None  # generates no motion
+    held = on_disk["arms"]["motion_pretrain"]["motion"]["heldout"]
+    assert held["steps"] > 0 and 0 <= held["exact"] <= held["per_axis"] <= 1
+    assert on_disk["stage1"]["stage1_adaptive"]["steps"] == config.stage1_steps
+    table = (tmp_path / "table.md").read_text()
+    assert "Δ Avg." in table and task in table and "w/o motion" in table
+    for name in ("success.png", "curves.png", f"strips/{task}.png", f"rollouts/{task}.gif"):
+        assert (tmp_path / name).stat().st_size > 1000, name
