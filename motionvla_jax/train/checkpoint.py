@@ -1,0 +1,170 @@
+"""Checkpoints of a training run with orbax's ``CheckpointManager``, and loading one for inference.
+
+One step directory ``WORKDIR/checkpoints/STEP`` holds four items:
+
+* ``params``: every model parameter as a pure dict (what inference loads; nothing else is needed);
+* ``state``: the optimizer state and the step (resuming also restores ``params``);
+* ``assets``: JSON with the resolved ``TrainConfig``, every dataset's statistics in the OpenVLA
+  ``dataset_statistics.json`` shape, and the tokenizer facts;
+* ``data``: the grain iterator state of every process (one JSON file per process).
+
+Saves are asynchronous and atomic (orbax writes a temporary directory and renames it when every item is done), so a
+kill mid-save leaves the previous checkpoint as the latest. A latest checkpoint that fails to restore is reported and
+the one before it is used. Restores take their shardings from the caller's abstract targets, so a run can resume on
+a different mesh or device count.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import jax
+import orbax.checkpoint as ocp
+from flax import nnx
+
+from motionvla_jax.models.vla import VLA
+from motionvla_jax.train.config import TrainConfig
+
+logger = logging.getLogger(__name__)
+
+PARAMS, STATE, ASSETS, DATA = "params", "state", "assets", "data"
+CHECKPOINTS = "checkpoints"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint path that holds no usable checkpoint; the message names the path."""
+
+
+def checkpoint_dir(workdir: str | os.PathLike) -> Path:
+    return Path(workdir) / CHECKPOINTS
+
+
+def manager(workdir: str | os.PathLike, *, keep: int = 3, async_save: bool = True,
+            read_only: bool = False) -> ocp.CheckpointManager:
+    directory = checkpoint_dir(workdir).absolute()
+    options = ocp.CheckpointManagerOptions(max_to_keep=keep, enable_async_checkpointing=async_save,
+                                           create=not read_only, read_only=read_only)
+    return ocp.CheckpointManager(directory, options=options)
+
+
+def assets_dict(config: TrainConfig, statistics: Mapping[str, Any], tokenizer: Mapping[str, Any]) -> dict:
+    return {"config": config.to_dict(), "dataset_statistics": dict(statistics), "tokenizer": dict(tokenizer)}
+
+
+def save(mgr: ocp.CheckpointManager, step: int, *, params: dict, state: dict, assets: dict,
+         iterator=None, force: bool = False) -> bool:
+    """Starts an (asynchronous) save of every item at ``step``; returns whether orbax saved."""
+    from motionvla_jax.data import checkpoint as data_checkpoint
+
+    items = {PARAMS: ocp.args.StandardSave(params), STATE: ocp.args.StandardSave(state),
+             ASSETS: ocp.args.JsonSave(assets)}
+    if iterator is not None:
+        items[DATA] = data_checkpoint.save_args(iterator)
+    return mgr.save(step, args=ocp.args.Composite(**items), force=force)
+
+
+def restore(mgr: ocp.CheckpointManager, *, params_target: Any, state_target: Any | None, iterator=None,
+            step: int | None = None) -> tuple[int, dict]:
+    """Restores the newest usable step (or ``step``): ``(step, {"params", "state", "assets"})``.
+
+    Targets are abstract trees (``jax.ShapeDtypeStruct`` with shardings); the iterator, when given, is restored in
+    place. A damaged latest step is logged and the one before it tried, down to the oldest.
+    """
+    from motionvla_jax.data import checkpoint as data_checkpoint
+
+    steps = sorted(mgr.all_steps(), reverse=True) if step is None else [step]
+    if not steps:
+        raise CheckpointError(f"{mgr.directory}: no checkpoint to restore")
+    errors = []
+    for candidate in steps:
+        items = {PARAMS: ocp.args.StandardRestore(params_target), ASSETS: ocp.args.JsonRestore()}
+        if state_target is not None:
+            items[STATE] = ocp.args.StandardRestore(state_target)
+        if iterator is not None:
+            items[DATA] = data_checkpoint.restore_args(iterator)
+        try:
+            restored = mgr.restore(candidate, args=ocp.args.Composite(**items))
+        except Exception as err:  # orbax/tensorstore raise many types for damaged files; report and fall back
+            message = f"{mgr.directory}/{candidate}: checkpoint cannot be restored ({type(err).__name__}: " \
+                      f"{str(err).splitlines()[0][:300] if str(err) else ''})"
+            logger.error("%s; trying an older one", message)
+            errors.append(message)
+            continue
+        if errors:
+            logger.warning("restored step %d after %d damaged newer checkpoint(s)", candidate, len(errors))
+        return candidate, {PARAMS: restored[PARAMS], STATE: restored.get(STATE), ASSETS: restored[ASSETS]}
+    raise CheckpointError("no checkpoint could be restored: " + "; ".join(errors))
+
+
+# --- inference ----------------------------------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class InferenceCheckpoint:
+    config: TrainConfig
+    model: VLA
+    statistics: dict[str, dict]  # {dataset: {"action": {...}}}, the dataset_statistics.json shape
+    tokenizer: dict[str, Any]
+    step: int
+    path: str
+
+
+def _locate(path: str | os.PathLike, step: int | None) -> tuple[Path, int | None]:
+    """``(workdir, step)`` from a workdir, its ``checkpoints`` directory or one step directory."""
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"{path}: no such checkpoint directory")
+    if (path / PARAMS).is_dir() and path.name.isdigit():  # WORKDIR/checkpoints/STEP
+        return path.parent.parent, int(path.name) if step is None else step
+    if path.name == CHECKPOINTS:
+        return path.parent, step
+    if checkpoint_dir(path).is_dir():
+        return path, step
+    raise CheckpointError(f"{path}: not a training workdir or checkpoint step directory (no {CHECKPOINTS}/ and no "
+                          f"{PARAMS}/ inside)")
+
+
+def read_assets(path: str | os.PathLike, step: int | None = None) -> tuple[int, dict]:
+    """``(step, assets)`` of a checkpoint without touching its arrays."""
+    workdir, step = _locate(path, step)
+    with manager(workdir, read_only=True) as mgr:
+        steps = sorted(mgr.all_steps(), reverse=True) if step is None else [step]
+        for candidate in steps:
+            try:
+                return candidate, mgr.restore(candidate, args=ocp.args.Composite(
+                    **{ASSETS: ocp.args.JsonRestore()}))[ASSETS]
+            except Exception as err:  # a damaged step: try the one before
+                logger.error("%s/%s: assets cannot be read (%s); trying an older checkpoint",
+                             checkpoint_dir(workdir), candidate, type(err).__name__)
+    raise CheckpointError(f"{checkpoint_dir(workdir)}: no readable checkpoint")
+
+
+def load_inference(path: str | os.PathLike, *, step: int | None = None, mesh=None) -> InferenceCheckpoint:
+    """The trained model of a workdir (latest step) or a step directory, with its config and statistics.
+
+    Only the ``params`` and ``assets`` items are read. Without ``mesh`` the params land on the default device.
+    """
+    workdir, step = _locate(path, step)
+    step, assets = read_assets(workdir, step)
+    config = TrainConfig.from_dict(assets["config"], source=f"{checkpoint_dir(workdir)}/{step}/{ASSETS}")
+    abstract = nnx.eval_shape(lambda: VLA(config.model, rngs=nnx.Rngs(0)))
+    graphdef, state = nnx.split(abstract)
+    if mesh is None:
+        device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device),
+                              nnx.to_pure_dict(state))
+    else:
+        from motionvla_jax.train.state import abstract_tree, pure_shardings
+
+        target = abstract_tree(nnx.to_pure_dict(state), pure_shardings(state, mesh))
+    with manager(workdir, read_only=True) as mgr:
+        step, restored = restore(mgr, params_target=target, state_target=None, step=step)
+    nnx.replace_by_pure_dict(state, restored[PARAMS])
+    model = nnx.merge(graphdef, state)
+    return InferenceCheckpoint(config=config, model=model, statistics=dict(assets["dataset_statistics"]),
+                               tokenizer=dict(assets.get("tokenizer", {})), step=int(step),
+                               path=str(checkpoint_dir(workdir) / str(step)))

@@ -1,0 +1,346 @@
+"""`TrainConfig`: the one config type of a training run, composed of the model's and the data pipeline's configs.
+
+Everything that decides what a run computes lives here, frozen and validated on construction, so a preset, a
+command line override and a saved ``config.json`` are the same object. Checks that need the machine (device count,
+process count) run in ``validate_runtime`` before anything is compiled; both raise ``TrainConfigError`` with the
+dotted path of the field that is wrong.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from typing import Any, Literal
+
+from motionvla_jax.data.pipeline_config import PipelineConfig
+from motionvla_jax.models.vla import VLAConfig
+
+
+class TrainConfigError(ValueError):
+    """A training config value that cannot work; the message names the field by its dotted path."""
+
+
+def _fail(field: str, message: str) -> None:
+    raise TrainConfigError(f"{field}: {message}")
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimConfig:
+    """AdamW with global-norm clipping and warmup then a constant or cosine learning rate (the paper: 2e-5)."""
+
+    lr: float = 2e-5
+    schedule: Literal["constant", "cosine"] = "constant"
+    warmup_steps: int = 0
+    min_lr_ratio: float = 0.0  # cosine: final lr = lr * min_lr_ratio
+    b1: float = 0.9
+    b2: float = 0.999
+    eps: float = 1e-8
+    weight_decay: float = 0.0
+    clip_norm: float | None = 1.0  # global gradient norm; None = no clipping
+    # Regular expressions over dotted parameter paths (e.g. "vision\\.", "llm\\.embed_tokens"): matching parameters
+    # get no gradient and no optimizer state. VLAConfig.freeze="vision" is the same for the vision towers.
+    freeze: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        if not self.lr > 0:
+            _fail("optim.lr", f"must be > 0, got {self.lr}")
+        if self.schedule not in ("constant", "cosine"):
+            _fail("optim.schedule", f"must be 'constant' or 'cosine', got {self.schedule!r}")
+        if self.warmup_steps < 0:
+            _fail("optim.warmup_steps", f"must be >= 0, got {self.warmup_steps}")
+        if not 0.0 <= self.min_lr_ratio <= 1.0:
+            _fail("optim.min_lr_ratio", f"must be in [0, 1], got {self.min_lr_ratio}")
+        for name in ("b1", "b2"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                _fail(f"optim.{name}", f"must be in [0, 1), got {getattr(self, name)}")
+        if not self.eps > 0 or self.weight_decay < 0:
+            _fail("optim.eps", f"eps must be > 0 and weight_decay >= 0, got {self.eps}, {self.weight_decay}")
+        if self.clip_norm is not None and not self.clip_norm > 0:
+            _fail("optim.clip_norm", f"must be > 0 or None, got {self.clip_norm}")
+        object.__setattr__(self, "freeze", tuple(self.freeze))
+        for pattern in self.freeze:
+            try:
+                re.compile(pattern)
+            except re.error as err:
+                _fail("optim.freeze", f"{pattern!r} is not a regular expression ({err})")
+
+
+MESH_AXES = ("data", "fsdp", "model")
+
+
+@dataclasses.dataclass(frozen=True)
+class MeshConfig:
+    """Device mesh sizes; one may be -1 (all devices the others leave). ``model`` is the tensor-parallel axis.
+
+    The batch is split over ``data`` x ``fsdp``; parameters and optimizer state are sharded over ``fsdp`` (their
+    embed dimension) and ``model`` (heads, mlp, vocab), following ``parallel.rules.DEFAULT_RULES``.
+    """
+
+    data: int = 1
+    fsdp: int = -1
+    model: int = 1
+
+    def __post_init__(self):
+        sizes = self.sizes
+        if sum(s == -1 for s in sizes) > 1:
+            _fail("mesh", f"at most one axis may be -1, got {self.describe()}")
+        for name, size in zip(MESH_AXES, sizes):
+            if size != -1 and size < 1:
+                _fail(f"mesh.{name}", f"must be >= 1 or -1, got {size}")
+
+    @property
+    def sizes(self) -> tuple[int, int, int]:
+        return (self.data, self.fsdp, self.model)
+
+    def describe(self) -> str:
+        return ",".join(f"{n}={s}" for n, s in zip(MESH_AXES, self.sizes))
+
+    def resolve(self, num_devices: int) -> tuple[int, int, int]:
+        """Concrete axis sizes for ``num_devices`` devices, or a ``TrainConfigError`` saying why not."""
+        known = math.prod(s for s in self.sizes if s != -1)
+        if -1 in self.sizes:
+            if num_devices % known:
+                _fail("mesh", f"{self.describe()} does not divide the {num_devices} devices")
+            return tuple(num_devices // known if s == -1 else s for s in self.sizes)  # type: ignore[return-value]
+        if known != num_devices:
+            _fail("mesh", f"{self.describe()} needs {known} devices, but {num_devices} are available "
+                          f"(use -1 on one axis to take all)")
+        return self.sizes
+
+    @classmethod
+    def parse(cls, text: str) -> MeshConfig:
+        """``"data=2,fsdp=2,tensor=2"`` (``tensor`` is another name for ``model``); unnamed axes are 1."""
+        sizes = {"data": 1, "fsdp": 1, "model": 1}
+        for part in filter(None, (p.strip() for p in text.split(","))):
+            name, sep, value = part.partition("=")
+            name = "model" if name.strip() == "tensor" else name.strip()
+            if not sep or name not in sizes:
+                _fail("mesh", f"expected axis=size with axes {MESH_AXES} (or tensor), got {part!r} in {text!r}")
+            try:
+                sizes[name] = int(value)
+            except ValueError:
+                _fail(f"mesh.{name}", f"size must be an integer, got {value!r}")
+        return cls(**sizes)
+
+
+@dataclasses.dataclass(frozen=True)
+class CheckpointConfig:
+    every: int = 1000  # steps between saves (the last step is always saved)
+    keep: int = 3  # newest checkpoints kept
+    async_save: bool = True  # write in the background while training goes on
+
+    def __post_init__(self):
+        if self.every < 1:
+            _fail("checkpoint.every", f"must be >= 1, got {self.every}")
+        if self.keep < 1:
+            _fail("checkpoint.keep", f"must be >= 1, got {self.keep}")
+
+
+@dataclasses.dataclass(frozen=True)
+class LogConfig:
+    every: int = 10  # steps between logged metrics (metrics.jsonl, TensorBoard, progress bar)
+    tensorboard: bool = True
+    progress: bool = True  # tqdm bar on process 0
+
+    def __post_init__(self):
+        if self.every < 1:
+            _fail("log.every", f"must be >= 1, got {self.every}")
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """Held-out evaluation every ``every`` steps (0 = never) on ``batches`` batches of ``split``, no augmentation."""
+
+    every: int = 0
+    split: str = "val"
+    batches: int = 8
+
+    def __post_init__(self):
+        if self.every < 0:
+            _fail("eval.every", f"must be >= 0, got {self.every}")
+        if self.batches < 1:
+            _fail("eval.batches", f"must be >= 1, got {self.batches}")
+        if not self.split:
+            _fail("eval.split", "must name a split")
+
+
+INIT_KINDS = ("random", "hf", "checkpoint")
+
+
+@dataclasses.dataclass(frozen=True)
+class InitConfig:
+    """Where the weights start: ``random`` (the "from scratch" arm), ``hf`` (imported Hugging Face directories;
+    each part not given stays random) or ``checkpoint`` (params of an earlier run, e.g. stage 1 for stage 2; the
+    optimizer starts fresh)."""
+
+    kind: Literal["random", "hf", "checkpoint"] = "random"
+    seed: int = 0
+    llm_dir: str | None = None  # Qwen2.5 HF directory
+    dino_dir: str | None = None  # DINOv2-with-registers HF directory
+    siglip_dir: str | None = None  # SigLIP HF directory
+    checkpoint: str | None = None  # a workdir (latest step) or a step directory WORKDIR/checkpoints/STEP
+
+    def __post_init__(self):
+        if self.kind not in INIT_KINDS:
+            _fail("init.kind", f"must be one of {INIT_KINDS}, got {self.kind!r}")
+        if self.kind == "hf" and not (self.llm_dir or self.dino_dir or self.siglip_dir):
+            _fail("init", "kind='hf' needs at least one of init.llm_dir, init.dino_dir, init.siglip_dir")
+        if self.kind == "checkpoint" and not self.checkpoint:
+            _fail("init.checkpoint", "kind='checkpoint' needs the path of the run to start from")
+        if not 0 <= self.seed < 2**31:
+            _fail("init.seed", f"must be in [0, 2**31), got {self.seed}")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """A whole training run. ``batch_size`` is global; each process reads ``batch_size / process_count`` rows
+    (so ``data.batch_size`` is set from it at run time). With ``micro_batch_per_device`` a step accumulates
+    gradients over ``batch_size / (micro_batch_per_device * devices)`` micro-batches, which is how the paper's
+    batch of 2048 fits any device count; the result equals one big batch."""
+
+    name: str
+    model: VLAConfig
+    data: PipelineConfig
+    steps: int
+    batch_size: int
+    micro_batch_per_device: int | None = None
+    # Logits are computed only at up to this many target positions per row (the vocabulary has 151,936 ids);
+    # a row with more targets stops the run with a clear message. None = every position (slow, memory-hungry).
+    max_targets: int | None = 48
+    optim: OptimConfig = OptimConfig()
+    mesh: MeshConfig = MeshConfig()
+    checkpoint: CheckpointConfig = CheckpointConfig()
+    log: LogConfig = LogConfig()
+    eval: EvalConfig = EvalConfig()
+    init: InitConfig = InitConfig()
+
+    def __post_init__(self):
+        if not self.name or not re.fullmatch(r"[A-Za-z0-9_.+-]+", self.name):
+            _fail("name", f"must be a non-empty name of letters, digits and _.+-, got {self.name!r}")
+        parts = (("model", VLAConfig), ("data", PipelineConfig), ("optim", OptimConfig), ("mesh", MeshConfig),
+                 ("checkpoint", CheckpointConfig), ("log", LogConfig), ("eval", EvalConfig), ("init", InitConfig))
+        for field, kind in parts:
+            if not isinstance(getattr(self, field), kind):
+                _fail(field, f"must be a {kind.__name__}, got {type(getattr(self, field)).__name__}")
+        if self.steps < 1:
+            _fail("steps", f"must be >= 1, got {self.steps}")
+        if self.batch_size < 1:
+            _fail("batch_size", f"must be >= 1, got {self.batch_size}")
+        if self.micro_batch_per_device is not None and self.micro_batch_per_device < 1:
+            _fail("micro_batch_per_device", f"must be >= 1 or None, got {self.micro_batch_per_device}")
+        if self.max_targets is not None and self.max_targets < 1:
+            _fail("max_targets", f"must be >= 1 or None, got {self.max_targets}")
+        if self.max_targets is not None and self.max_targets >= self.data.seq_len:
+            _fail("max_targets", f"{self.max_targets} must be below data.seq_len={self.data.seq_len} (or None)")
+        image = self.model.dino.image_size
+        if self.data.image_size != image:
+            _fail("data.image_size", f"{self.data.image_size} differs from the model's image size {image} "
+                                     f"(model.dino/siglip.image_size)")
+        if self.data.tokenizer_path is None and self.model.llm.vocab < 151921:
+            _fail("model.llm.vocab", f"{self.model.llm.vocab} ids cannot hold the Qwen2.5 tokenizer's 151,921 "
+                                     f"(with the 256 action tokens); use 151936")
+        if self.model.action_begin + self.model.num_action_tokens > self.model.llm.vocab:
+            _fail("model.action_begin", "action ids do not fit the vocabulary")
+        if self.init.kind == "hf" and self.model.llm.vocab != 151936 and self.init.llm_dir:
+            _fail("model.llm.vocab", "an imported Qwen2.5 has 151,936 embedding rows")
+
+    def replace(self, **changes) -> TrainConfig:
+        return dataclasses.replace(self, **changes)
+
+    @property
+    def stage(self) -> str:
+        return self.data.stage
+
+    def to_dict(self) -> dict[str, Any]:
+        return _to_jsonable(dataclasses.asdict(self))
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], *, source: str = "config") -> TrainConfig:
+        """The inverse of ``to_dict``; unknown keys and bad values name ``source`` and the field."""
+        try:
+            return _from_dict(cls, data, "")
+        except TrainConfigError as err:
+            raise TrainConfigError(f"{source}: {err}") from None
+        except (TypeError, ValueError) as err:
+            raise TrainConfigError(f"{source}: {err}") from None
+
+    def resolved_mesh(self, num_devices: int) -> tuple[int, int, int]:
+        return self.mesh.resolve(num_devices)
+
+    def grad_accum(self, num_devices: int) -> int:
+        """Micro-batches per step on ``num_devices`` devices (1 without ``micro_batch_per_device``)."""
+        if self.micro_batch_per_device is None:
+            return 1
+        micro = self.micro_batch_per_device * num_devices
+        if self.batch_size % micro:
+            _fail("micro_batch_per_device", f"batch_size={self.batch_size} is not a multiple of "
+                                            f"{self.micro_batch_per_device} x {num_devices} devices = {micro}")
+        return self.batch_size // micro
+
+
+def validate_runtime(config: TrainConfig, *, num_devices: int, process_count: int) -> tuple[int, int, int]:
+    """The checks that need the machine; returns the resolved mesh sizes. Runs before anything compiles."""
+    data, fsdp, model = config.resolved_mesh(num_devices)
+    if config.batch_size % process_count:
+        _fail("batch_size", f"{config.batch_size} is not divisible by the {process_count} processes")
+    accum = config.grad_accum(num_devices)
+    shards = data * fsdp
+    if (config.batch_size // accum) % shards:
+        _fail("batch_size", f"the micro-batch of {config.batch_size // accum} rows is not divisible by the "
+                            f"{shards} batch shards of mesh data={data},fsdp={fsdp}")
+    if not config.data.data_dir:
+        _fail("data.data_dir", "is empty: pass --data-dir DIR (the tfds layout DIR/NAME/VERSION)")
+    return data, fsdp, model
+
+
+# --- JSON round trip -------------------------------------------------------------------------------------------
+
+def _to_jsonable(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_to_jsonable(v) for v in value]
+    return value
+
+
+def _from_dict(cls, data: Any, prefix: str):
+    """Builds dataclass ``cls`` from JSON data, recursing into dataclass-typed fields; tuples come back as tuples."""
+    import typing
+
+    from motionvla_jax import motion
+
+    if not isinstance(data, dict):
+        raise TrainConfigError(f"{prefix or 'config'}: expected an object, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise TrainConfigError(f"{prefix or 'config'}: unknown field(s) {unknown}")
+    values = {}
+    for name, raw in data.items():
+        path = f"{prefix}.{name}" if prefix else name
+        hint = hints[name]
+        if name == "motion_config" and raw is not None:  # a union of two configs: the method field picks it
+            kind = motion.FixedConfig if data.get("motion_method") == "fixed" else motion.AdaptiveConfig
+            values[name] = _from_dict(kind, raw, path)
+            continue
+        target = _dataclass_in(hint)
+        if target is not None and isinstance(raw, dict):
+            values[name] = _from_dict(target, raw, path)
+        elif isinstance(raw, list):
+            values[name] = tuple(tuple(v) if isinstance(v, list) else v for v in raw)
+        else:
+            values[name] = raw
+    return cls(**values)
+
+
+def _dataclass_in(hint: Any):
+    import typing
+
+    if dataclasses.is_dataclass(hint):
+        return hint
+    for arg in typing.get_args(hint):
+        if dataclasses.is_dataclass(arg):
+            return arg
+    return None

@@ -1,0 +1,341 @@
+"""The training loop: config -> mesh -> data -> sharded params -> jitted steps -> metrics and checkpoints.
+
+``train(config, workdir)`` is the whole run, the same on one CPU and on a pod (every process calls it). A workdir
+that holds checkpoints resumes from the newest usable one, data iterator included, so the same command with a
+larger ``--steps`` continues the same curve. SIGTERM (preemption) finishes the current step, saves and returns.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import logging
+import signal
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+from jax.sharding import NamedSharding, PartitionSpec
+
+from motionvla_jax.train import checkpoint as ckpt
+from motionvla_jax.train import state as st
+from motionvla_jax.train.metrics import METRICS_FILE
+from motionvla_jax.train.config import MESH_AXES, TrainConfig, TrainConfigError, validate_runtime
+from motionvla_jax.train.step import finish_metrics, make_eval_step, make_train_step, statistics_table
+
+logger = logging.getLogger(__name__)
+
+CONFIG_FILE = "config.json"
+
+
+class TargetsDroppedError(TrainConfigError):
+    """A batch had more loss targets per row than ``max_targets``: training on it would be silently wrong."""
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainResult:
+    workdir: str
+    step: int
+    metrics_path: str
+    preempted: bool = False
+
+
+class _Preemption:
+    """SIGTERM sets a flag; the loop saves at the next step boundary (all processes agree on the step)."""
+
+    def __init__(self):
+        self.requested = False
+        self._previous = None
+
+    def __enter__(self):
+        with contextlib.suppress(ValueError):  # not the main thread: no handler, no preemption saves
+            self._previous = signal.signal(signal.SIGTERM, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        self.requested = True
+
+    def __exit__(self, *exc):
+        if self._previous is not None:
+            signal.signal(signal.SIGTERM, self._previous)
+
+    def agreed(self) -> bool:
+        if jax.process_count() == 1:
+            return self.requested
+        from jax.experimental import multihost_utils
+
+        return bool(np.max(multihost_utils.process_allgather(np.int32(self.requested))))
+
+
+def build_mesh(config: TrainConfig):
+    from motionvla_jax.parallel.mesh import make_mesh
+
+    sizes = validate_runtime(config, num_devices=jax.device_count(), process_count=jax.process_count())
+    return make_mesh(sizes, MESH_AXES)
+
+
+def data_config(config: TrainConfig, *, split: str | None = None, evaluation: bool = False):
+    """The pipeline config of this process: the global batch split evenly over processes."""
+    data = dataclasses.replace(config.data, batch_size=config.batch_size // jax.process_count())
+    if evaluation:
+        data = dataclasses.replace(data, split=split or config.eval.split, augment=False, shuffle=False)
+    return data
+
+
+def tokenizer_facts(config: TrainConfig) -> dict[str, Any]:
+    from motionvla_jax.tokens import QWEN
+
+    return {"kind": "qwen2.5", "path": config.data.tokenizer_path, "action_begin": config.model.action_begin,
+            "num_action_tokens": config.model.num_action_tokens, "im_start": QWEN.im_start, "im_end": QWEN.im_end,
+            "pad": QWEN.pad}
+
+
+def _write_config(workdir: Path, config: TrainConfig) -> None:
+    from motionvla_jax.atomic import write_text
+
+    path = workdir / CONFIG_FILE
+    if path.exists():
+        try:
+            old = TrainConfig.from_dict(json.loads(path.read_text()), source=str(path))
+        except (ValueError, json.JSONDecodeError) as err:
+            logger.warning("%s: unreadable (%s); it is replaced", path, err)
+        else:
+            changed = _diff(old.to_dict(), config.to_dict())
+            if changed:
+                logger.warning("%s: this run differs from the saved config in %s", path, ", ".join(changed[:12]))
+    write_text(path, json.dumps(config.to_dict(), indent=2) + "\n")
+
+
+def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for key in sorted(set(a) | set(b)):
+            out += _diff(a.get(key), b.get(key), f"{prefix}.{key}" if prefix else key)
+        return out
+    return [] if a == b else [prefix]
+
+
+def init_params(config: TrainConfig, parts: st.Parts, shardings: tuple[dict, dict]) -> tuple[dict, dict]:
+    """Trainable and other params per ``config.init``, created directly with their shardings."""
+    from motionvla_jax.models.vla import VLA
+
+    init = config.init
+
+    def fresh():
+        return st.split_model(VLA(config.model, rngs=nnx.Rngs(init.seed)), config)
+
+    trainable, rest = jax.jit(fresh, out_shardings=shardings)()
+    if init.kind == "hf":
+        trainable, rest = _load_hf(config, parts, trainable, rest, shardings)
+    elif init.kind == "checkpoint":
+        trainable, rest = _load_checkpoint_params(config, parts, shardings)
+    return trainable, rest
+
+
+def _load_hf(config, parts, trainable, rest, shardings):
+    from motionvla_jax import convert
+    from motionvla_jax.models.vla import load_parts
+
+    model = parts.merge(trainable, rest)
+    loaded = {}
+    for part, kind, directory in (("llm", "qwen2", config.init.llm_dir), ("dino", "dinov2", config.init.dino_dir),
+                                  ("siglip", "siglip", config.init.siglip_dir)):
+        if directory:
+            kwargs = {} if part == "llm" else {"image_size": config.model.dino.image_size}
+            loaded[part] = convert.kind_module(kind).import_hf(directory, **kwargs)
+            logger.info("init: %s from %s", part, directory)
+    load_parts(model, **loaded)
+    trainable, rest = st.split_model(model, config)
+    return jax.device_put(trainable, shardings[0]), jax.device_put(rest, shardings[1])
+
+
+def _load_checkpoint_params(config, parts, shardings):
+    """Params of another run (stage 1 for stage 2): every parameter must match this model's shapes."""
+    source = Path(config.init.checkpoint)
+    workdir, step = ckpt._locate(source, None)
+    full_target = _merge_dicts(st.abstract_tree(nnx.to_pure_dict(parts.trainable), shardings[0]),
+                               st.abstract_tree(nnx.to_pure_dict(parts.rest), shardings[1]))
+    with ckpt.manager(workdir, read_only=True) as mgr:
+        step, restored = ckpt.restore(mgr, params_target=full_target, state_target=None, step=step)
+    logger.info("init: params of %s step %d (optimizer starts fresh)", workdir, step)
+    return _split_like(restored[ckpt.PARAMS], nnx.to_pure_dict(parts.trainable), nnx.to_pure_dict(parts.rest))
+
+
+def _merge_dicts(a: dict, b: dict) -> dict:
+    out = dict(a)
+    for key, value in b.items():
+        out[key] = _merge_dicts(out[key], value) if key in out and isinstance(value, dict) else value
+    return out
+
+
+def _split_like(full: dict, first: dict, second: dict) -> tuple[dict, dict]:
+    def take(tree, shape):
+        return {k: take(tree[k], v) if isinstance(v, dict) else tree[k] for k, v in shape.items()}
+    return take(full, first), take(full, second)
+
+
+class Trainer:
+    """Everything compiled and placed for one config on one mesh; ``train`` drives it."""
+
+    def __init__(self, config: TrainConfig, mesh, num_datasets: int):
+        self.config = config
+        self.mesh = mesh
+        self.parts = st.abstract_parts(config)  # outside jax.set_mesh: logical names are not mesh axes
+        self.shardings = (st.pure_shardings(self.parts.trainable, mesh), st.pure_shardings(self.parts.rest, mesh))
+        self.abstract = (nnx.to_pure_dict(self.parts.trainable), nnx.to_pure_dict(self.parts.rest))
+        self.tx = st.optimizer(config)
+        self.opt_shardings = st.opt_state_shardings(self.tx, self.abstract[0], self.shardings[0], mesh)
+        self.replicated = NamedSharding(mesh, PartitionSpec())
+        self.accum = config.grad_accum(mesh.devices.size)
+        self.num_datasets = num_datasets
+        self.table = None  # per-dataset de-normalization arrays; set_statistics fills it
+        from motionvla_jax.data.sharding import batch_spec
+
+        self.batch_sharding = NamedSharding(mesh, batch_spec(mesh))
+        step = make_train_step(self.parts, self.tx, accum=self.accum, max_targets=config.max_targets,
+                               schedule=st.learning_rate(config.optim, config.steps))
+        table_sharding = {"q01": self.replicated, "q99": self.replicated, "mask": self.replicated}
+        self.step_fn = jax.jit(
+            step,
+            in_shardings=(self.shardings[0], self.shardings[1], self.opt_shardings, self.replicated,
+                          self.batch_sharding, table_sharding),
+            out_shardings=(self.shardings[0], self.opt_shardings, self.replicated),
+            donate_argnums=(0, 2),
+        )
+        self.eval_fn = jax.jit(make_eval_step(self.parts, max_targets=config.max_targets),
+                               in_shardings=(self.shardings[0], self.shardings[1], self.batch_sharding,
+                                             table_sharding), out_shardings=self.replicated)
+
+    def set_statistics(self, statistics: list[dict]) -> None:
+        """The action statistics of each dataset of the mixture, in its order (batch.dataset_index)."""
+        if len(statistics) != self.num_datasets:
+            raise ValueError(f"{len(statistics)} statistics for {self.num_datasets} datasets")
+        self.table = {k: jax.device_put(v, self.replicated) for k, v in statistics_table(statistics).items()}
+
+    def abstract_batch(self):
+        """ShapeDtypeStructs of one global batch (for AOT lowering)."""
+        from motionvla_jax.batch import Batch
+
+        b, length, image = self.config.batch_size, self.config.data.seq_len, self.config.data.image_size
+        shapes = dict(images=((b, image, image, 3), jnp.uint8), tokens=((b, length), jnp.int32),
+                      lengths=((b,), jnp.int32), loss_mask=((b, length), jnp.bool_), actions=((b, 7), jnp.float32),
+                      motion_codes=((b, 6), jnp.int8), dataset_index=((b,), jnp.int32))
+        return Batch(**{k: jax.ShapeDtypeStruct(s, d, sharding=self.batch_sharding) for k, (s, d) in shapes.items()})
+
+    def abstract_args(self):
+        """Abstract arguments of ``step_fn``: what AOT compilation lowers against, nothing allocated."""
+        table = {k: jax.ShapeDtypeStruct((self.num_datasets, 7), jnp.bool_ if k == "mask" else jnp.float32,
+                                         sharding=self.replicated) for k in ("q01", "q99", "mask")}
+        state = self.state_target()
+        return (st.abstract_tree(self.abstract[0], self.shardings[0]),
+                st.abstract_tree(self.abstract[1], self.shardings[1]), state["opt_state"],
+                jax.ShapeDtypeStruct((), jnp.int32, sharding=self.replicated), self.abstract_batch(), table)
+
+    def init_opt_state(self, trainable: dict) -> Any:
+        return jax.jit(self.tx.init, out_shardings=self.opt_shardings)(trainable)
+
+    def state_target(self) -> dict:
+        abstract_opt = jax.eval_shape(self.tx.init, self.abstract[0])
+        return {"opt_state": st.abstract_tree(abstract_opt, self.opt_shardings),
+                "step": jax.ShapeDtypeStruct((), jnp.int32, sharding=self.replicated)}
+
+    def params_target(self) -> dict:
+        return _merge_dicts(st.abstract_tree(self.abstract[0], self.shardings[0]),
+                            st.abstract_tree(self.abstract[1], self.shardings[1]))
+
+    def split_params(self, full: dict) -> tuple[dict, dict]:
+        return _split_like(full, self.abstract[0], self.abstract[1])
+
+
+def train(config: TrainConfig, workdir: str) -> TrainResult:
+    """Runs (or resumes) ``config`` in ``workdir`` to ``config.steps``; every process of the job calls this."""
+    from motionvla_jax.data.pipeline import build_pipeline
+    from motionvla_jax.data.sharding import to_global
+    from motionvla_jax.train.metrics import MetricsWriter, StepTimer
+    from motionvla_jax.train.evaluate import HeldOutEvaluator
+
+    workdir_path = Path(workdir).absolute()
+    mesh = build_mesh(config)  # validates the config against this machine before anything compiles
+    if jax.process_index() == 0:
+        from motionvla_jax.atomic import output_error
+
+        try:
+            workdir_path.mkdir(parents=True, exist_ok=True)
+            _write_config(workdir_path, config)
+        except OSError as err:
+            raise output_error(workdir_path, err) from None
+
+    pipeline = build_pipeline(data_config(config))
+    statistics = pipeline.statistics
+    trainer_stats = [statistics[name]["action"] for name in pipeline.datasets]
+    evaluator = HeldOutEvaluator(config, pipeline.datasets) if config.eval.every else None
+
+    trainer = Trainer(config, mesh, len(trainer_stats))
+    trainer.set_statistics(trainer_stats)
+    iterator = iter(pipeline)
+    mgr = ckpt.manager(workdir_path, keep=config.checkpoint.keep, async_save=config.checkpoint.async_save)
+    assets = ckpt.assets_dict(config, statistics, tokenizer_facts(config))
+    start = 0
+    if mgr.latest_step() is not None:
+        start, restored = ckpt.restore(mgr, params_target=trainer.params_target(),
+                                       state_target=trainer.state_target(), iterator=iterator)
+        trainable, rest = trainer.split_params(restored[ckpt.PARAMS])
+        opt_state = restored[ckpt.STATE]["opt_state"]
+        logger.info("resumed %s at step %d", workdir_path, start)
+    else:
+        trainable, rest = init_params(config, trainer.parts, trainer.shardings)
+        opt_state = trainer.init_opt_state(trainable)
+
+    with jax.set_mesh(mesh):  # activation constraints (parallel.rules.constrain) read the mesh from here
+        writer = MetricsWriter(workdir_path, config, process_index=jax.process_index())
+        timer = StepTimer(config, trainer.mesh)
+        dropped = jnp.zeros((), jnp.float32)
+        step = start
+        preempted = False
+        with _Preemption() as preemption, writer.progress(start, config.steps) as bar:
+            try:
+                while step < config.steps:
+                    with timer.waiting():
+                        host_batch = next(iterator)
+                        batch = to_global(host_batch, mesh)
+                    trainable, opt_state, metrics = trainer.step_fn(
+                        trainable, rest, opt_state, jnp.asarray(step, jnp.int32), batch, trainer.table)
+                    dropped = dropped + metrics["dropped_targets"]
+                    step += 1
+                    timer.stepped()
+                    last = step == config.steps
+                    if step % config.log.every == 0 or last:
+                        values = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                        if float(dropped) > 0:
+                            raise TargetsDroppedError(
+                                f"max_targets: by step {step}, {int(float(dropped))} loss targets fell beyond "
+                                f"max_targets={config.max_targets} in a row (prompts of data.stage="
+                                f"{config.stage!r} have more); raise --max-targets")
+                        values.update(timer.report(step))
+                        values["skips"] = iterator.skips.total()
+                        writer.log(step, values)
+                        bar.update(step - bar.n)
+                        bar.set_postfix(loss=f"{values['loss']:.3f}", refresh=False)
+                    if evaluator is not None and (step % config.eval.every == 0 or last):
+                        writer.log(step, dict(evaluator.run(trainer, trainable, rest)), eval_row=True)
+                    preempt = preemption.agreed() if (step % config.log.every == 0 or preemption.requested) \
+                        else False
+                    if step % config.checkpoint.every == 0 or last or preempt:
+                        ckpt.save(mgr, step, params=_merge_dicts(trainable, rest),
+                                  state={"opt_state": opt_state, "step": jnp.asarray(step, jnp.int32)},
+                                  assets=assets, iterator=iterator, force=True)
+                    if preempt and not last:
+                        preempted = True
+                        logger.warning("SIGTERM: saved step %d in %s; the same command resumes", step, workdir_path)
+                        break
+            finally:
+                mgr.wait_until_finished()
+                mgr.close()
+                writer.close()
+    return TrainResult(workdir=str(workdir_path), step=step, metrics_path=str(workdir_path / METRICS_FILE),
+                       preempted=preempted)

@@ -1,0 +1,125 @@
+"""The one registry of named training runs: model size x stage x data mixture, with the paper's hyperparameters.
+
+Names are ``{size}-{stage}-{mixture}``: sizes ``tiny`` (runs the real code path on a CPU), ``0.5b``, ``1.5b``, ``3b``;
+stages ``pretrain`` (motion-only, stage 1), ``finetune`` (motion + action, stage 2) and ``action_only`` (the paper's
+"w/o motion" arm); mixtures ``oxe7`` (stage 1 only) and the four LIBERO suites and ``bridge`` (stage 2 only), as the
+paper uses them. ``{size}-pretrain-oxe7-rawmotion`` pretrains on the fixed-threshold baseline's labels (the paper's
+"raw motion" ablation row). The "from scratch" arm is a finetune preset with ``init.kind=random`` (the default);
+stage 2 after stage 1 sets ``--init.kind checkpoint --init.checkpoint STAGE1_WORKDIR``.
+
+Paper (Implementation Details): global batch 2048 for pretraining and 512 for finetuning, lr 2e-5, 224 px images.
+AdamW and clipping at 1.0 follow OpenVLA; the step counts are this project's choice (the paper gives none).
+"""
+
+from __future__ import annotations
+
+import fnmatch
+
+from motionvla_jax.data.pipeline_config import PipelineConfig
+from motionvla_jax.models.vla import VLAConfig
+from motionvla_jax.train.config import (CheckpointConfig, EvalConfig, LogConfig, MeshConfig, OptimConfig,
+                                        TrainConfigError,
+                                        TrainConfig)
+
+# The paper's stage-1 mixture: 7 OXE subsets with end-effector actions (furniture_bench and jaco_play named in the
+# paper, the other five from OpenVLA's EEF-action set); ~12k trajectories. LIBERO and Bridge are held out of it.
+MIXTURES: dict[str, tuple[str, ...]] = {
+    "oxe7": (
+        "furniture_bench_dataset_converted_externally_to_rlds",
+        "jaco_play",
+        "taco_play",
+        "viola",
+        "berkeley_autolab_ur5",
+        "stanford_hydra_dataset_converted_externally_to_rlds",
+        "austin_sailor_dataset_converted_externally_to_rlds",
+    ),
+    "libero_spatial": ("libero_spatial_no_noops",),
+    "libero_object": ("libero_object_no_noops",),
+    "libero_goal": ("libero_goal_no_noops",),
+    "libero_10": ("libero_10_no_noops",),
+    "bridge": ("bridge_orig",),
+}
+SIZES = ("tiny", "0.5b", "1.5b", "3b")
+STAGE_MIXTURES = {
+    "pretrain": ("oxe7",),
+    "finetune": ("libero_spatial", "libero_object", "libero_goal", "libero_10", "bridge"),
+    "action_only": ("libero_spatial", "libero_object", "libero_goal", "libero_10", "bridge"),
+}
+SEQ_LEN = 112  # system + user + motion + assistant turns of the longest instructions fit with room to spare
+
+
+def tiny_model() -> VLAConfig:
+    """The tiny VLA on the real Qwen2.5 vocabulary (the real tokenizer's ids), tiny ViTs at 28 px."""
+    base = VLAConfig.preset("tiny")
+    return base.replace(llm=base.llm.replace(vocab=151936), action_begin=151665)
+
+
+def _model(size: str) -> VLAConfig:
+    if size == "tiny":
+        return tiny_model()
+    # bf16 compute on fp32 master weights, every decoder layer rematerialized: the paper's batch fits by accumulation.
+    return VLAConfig.preset(size).with_precision(dtype="bfloat16", param_dtype="float32", remat="full")
+
+
+def _build(size: str, stage: str, mixture: str, *, raw_motion: bool = False) -> TrainConfig:
+    tiny = size == "tiny"
+    model = _model(size)
+    data = PipelineConfig(
+        datasets=MIXTURES[mixture], data_dir="", stage=stage, seq_len=SEQ_LEN, image_size=model.dino.image_size,
+        motion_method="fixed" if raw_motion else "adaptive", log_every_s=600.0 if tiny else 60.0,
+    )
+    pretrain = stage == "pretrain"
+    name = f"{size}-{stage}-{mixture}" + ("-rawmotion" if raw_motion else "")
+    if tiny:
+        return TrainConfig(
+            name=name, model=model, data=data, steps=20, batch_size=8, max_targets=32,
+            optim=OptimConfig(lr=1e-2, warmup_steps=2, clip_norm=1.0),
+            mesh=MeshConfig(data=1, fsdp=-1, model=1),
+            checkpoint=CheckpointConfig(every=10, keep=2), log=LogConfig(every=1), eval=EvalConfig(every=0),
+        )
+    return TrainConfig(
+        name=name, model=model, data=data,
+        steps=50_000 if pretrain else 30_000,
+        batch_size=2048 if pretrain else 512,
+        micro_batch_per_device=16 if size != "3b" else 8,
+        optim=OptimConfig(lr=2e-5, warmup_steps=500 if pretrain else 0, clip_norm=1.0),
+        mesh=MeshConfig(data=1, fsdp=-1, model=1),
+        checkpoint=CheckpointConfig(every=2000, keep=3), log=LogConfig(every=10), eval=EvalConfig(every=0),
+    )
+
+
+def _registry() -> dict[str, TrainConfig]:
+    configs: dict[str, TrainConfig] = {}
+    for size in SIZES:
+        for stage, mixtures in STAGE_MIXTURES.items():
+            for mixture in mixtures:
+                config = _build(size, stage, mixture)
+                configs[config.name] = config
+        raw = _build(size, "pretrain", "oxe7", raw_motion=True)
+        configs[raw.name] = raw
+    return configs
+
+
+_CONFIGS: dict[str, TrainConfig] = _registry()
+
+
+def names() -> list[str]:
+    return sorted(_CONFIGS)
+
+
+def get(name: str) -> TrainConfig:
+    """The named preset; an unknown name is one line listing near matches."""
+    if name not in _CONFIGS:
+        import difflib
+
+        close = difflib.get_close_matches(name, _CONFIGS, n=4, cutoff=0.5)
+        hint = f"; did you mean {', '.join(close)}?" if close else f"; `motionvla train --list` shows all {len(_CONFIGS)}"
+        raise TrainConfigError(f"unknown training preset {name!r}{hint}")
+    return _CONFIGS[name]
+
+
+def matching(pattern: str) -> list[str]:
+    """Preset names matching a shell pattern (``*-finetune-libero_spatial``) or containing ``{size}``."""
+    if "{size}" in pattern:
+        return [n for n in (pattern.format(size=s) for s in SIZES) if n in _CONFIGS]
+    return [n for n in names() if fnmatch.fnmatchcase(n, pattern)]

@@ -1,0 +1,169 @@
+"""Training end to end on fixture datasets in their real RLDS schema: the tiny preset learns, a stopped run resumes
+to the same curve and the same batches (also after SIGTERM), stage 2 starts from stage 1's params, a damaged latest
+checkpoint falls back to the one before, and the curves plot.
+
+The runs use the 8 host CPU devices of the test session (FSDP over 8); a persistent compilation cache makes the
+repeated compiles of the same step cheap.
+"""
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from motionvla_jax.data import fixtures
+from motionvla_jax.train import presets
+from motionvla_jax.train.checkpoint import load_inference
+from motionvla_jax.train.loop import train
+from motionvla_jax.train.metrics import latest_rows, read_metrics
+
+STEPS = 8
+
+
+@pytest.fixture(scope="module")
+def compile_cache(tmp_path_factory):
+    path = tmp_path_factory.mktemp("jax_cache")
+    old = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    yield path
+    jax.config.update("jax_compilation_cache_dir", old[0])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", old[1])
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("rlds")
+    fixtures.write_fixture("libero_spatial_no_noops", root, num_episodes=4, seed=0, num_steps=(10, 14))
+    fixtures.write_fixture("jaco_play", root, num_episodes=3, seed=1)
+    return str(root)
+
+
+def config(data_dir, name="tiny-finetune-libero_spatial", **changes):
+    base = presets.get(name)
+    data = dataclasses.replace(base.data, data_dir=data_dir, **changes.pop("data", {}))
+    fields = {"steps": STEPS, "checkpoint": dataclasses.replace(base.checkpoint, every=4, async_save=True),
+              "log": dataclasses.replace(base.log, progress=False, tensorboard=True)}
+    return base.replace(data=data, **{**fields, **changes})
+
+
+def losses(workdir):
+    return [row["loss"] for row in latest_rows(read_metrics(workdir))]
+
+
+@pytest.fixture(scope="module")
+def full_run(data_dir, compile_cache, tmp_path_factory):
+    workdir = tmp_path_factory.mktemp("full")
+    result = train(config(data_dir), str(workdir))
+    return workdir, result
+
+
+def test_tiny_preset_learns_and_logs_every_metric(full_run):
+    workdir, result = full_run
+    assert result.step == STEPS and not result.preempted
+    rows = latest_rows(read_metrics(workdir))
+    assert [r["step"] for r in rows] == list(range(1, STEPS + 1))
+    for key in ("loss", "motion_accuracy", "action_accuracy", "action_l1", "lr", "grad_norm", "tokens_per_s",
+                "step_time_s", "data_wait_share", "mfu", "skips"):
+        assert all(np.isfinite(r[key]) for r in rows), key
+    loss = [r["loss"] for r in rows]
+    assert np.mean(loss[-2:]) < loss[0] - 1.0, loss  # clearly falls within a few steps
+    assert rows[-1]["lr"] == pytest.approx(1e-2)
+    assert any(p.name.startswith("events.out.tfevents") for p in (workdir / "tensorboard").iterdir())
+    saved = json.loads((workdir / "config.json").read_text())
+    assert saved["name"] == "tiny-finetune-libero_spatial" and saved["steps"] == STEPS
+    assert sorted(int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit()) == [4, 8]
+
+
+def test_stopped_run_resumes_to_the_same_curve_and_batches(full_run, data_dir, tmp_path):
+    workdir, _ = full_run
+    half = train(config(data_dir, steps=STEPS // 2), str(tmp_path))
+    assert half.step == STEPS // 2
+    resumed = train(config(data_dir), str(tmp_path))  # same command, larger --steps
+    assert resumed.step == STEPS
+    assert losses(tmp_path) == losses(workdir)  # bitwise on CPU
+    # The data iterators stand at the same position: the same batches were read.
+    state = "checkpoints/8/data/process_0-of-1.json"
+    assert json.loads((tmp_path / state).read_text()) == json.loads((workdir / state).read_text())
+
+
+def test_sigterm_saves_and_the_same_command_resumes(full_run, data_dir, compile_cache, tmp_path):
+    workdir, _ = full_run
+    env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(compile_cache),
+           "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
+    command = [sys.executable, "-m", "motionvla_jax.cli", "train", "tiny-finetune-libero_spatial", "--workdir",
+               str(tmp_path), "--data-dir", data_dir, "--steps", str(STEPS), "--checkpoint.every", "4",
+               "--log.progress", "False"]
+    proc = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    metrics = tmp_path / "metrics.jsonl"
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline and proc.poll() is None:
+        if metrics.exists() and len(metrics.read_text().splitlines()) >= 2:
+            break
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGTERM)
+    output, _ = proc.communicate(timeout=240)
+    assert proc.returncode == 0, output[-3000:]
+    stopped = sorted(int(p.name) for p in (tmp_path / "checkpoints").iterdir() if p.name.isdigit())
+    assert stopped and stopped[-1] < STEPS, (stopped, output[-2000:])
+    assert "SIGTERM" in output and "Traceback" not in output
+    train(config(data_dir), str(tmp_path))
+    assert losses(tmp_path) == losses(workdir)
+
+
+def test_stage_two_starts_from_stage_one_params(data_dir, compile_cache, tmp_path):
+    from flax import nnx
+
+    from motionvla_jax.train import state as st
+    from motionvla_jax.train.loop import Trainer, build_mesh, init_params
+
+    stage1 = config(data_dir, name="tiny-pretrain-oxe7", steps=2, data={"datasets": ("jaco_play",)})
+    train(stage1, str(tmp_path / "stage1"))
+    loaded = load_inference(tmp_path / "stage1")
+    assert loaded.step == 2 and loaded.config == stage1 and set(loaded.statistics) == {"jaco_play"}
+    stage2 = config(data_dir).replace(init=dataclasses.replace(config(data_dir).init, kind="checkpoint",
+                                                               checkpoint=str(tmp_path / "stage1")))
+    trainer = Trainer(stage2, build_mesh(stage2), num_datasets=1)
+    trainable, rest = init_params(stage2, trainer.parts, trainer.shardings)
+    want = nnx.to_pure_dict(nnx.state(loaded.model))
+    got = trainer.parts.merge(trainable, rest)
+    for (path, a), (_, b) in zip(jax.tree_util.tree_leaves_with_path(nnx.to_pure_dict(nnx.state(got))),
+                                 jax.tree_util.tree_leaves_with_path(want)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=str(path))
+    fresh = init_params(config(data_dir), trainer.parts, trainer.shardings)[0]
+    assert st.count(fresh) == st.count(trainable)
+    assert not np.array_equal(np.asarray(jax.tree.leaves(fresh)[0]), np.asarray(jax.tree.leaves(trainable)[0]))
+
+
+def test_damaged_latest_checkpoint_falls_back_to_the_one_before(full_run, tmp_path, caplog):
+    import shutil
+
+    workdir, _ = full_run
+    copy = tmp_path / "run"
+    shutil.copytree(workdir, copy)
+    blobs = [p for p in (copy / "checkpoints" / "8" / "params" / "d").rglob("*") if p.is_file()]
+    assert blobs
+    for blob in blobs:  # the array data of the newest step
+        blob.write_bytes(b"\0" * 16)
+    loaded = load_inference(copy)
+    assert loaded.step == 4
+    assert any("checkpoints/8: checkpoint cannot be restored" in r.getMessage() for r in caplog.records)
+
+
+def test_plot_metrics_writes_a_png(full_run, tmp_path, capsys):
+    from motionvla_jax import cli
+
+    workdir, _ = full_run
+    assert cli.main(["plot", "metrics", str(workdir), "--out", str(tmp_path / "curves.png")]) == 0
+    png = tmp_path / "curves.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    assert cli.main(["plot", "metrics", str(tmp_path / "nothing"), "--out", str(png)]) == 2
+    assert "no metrics" in capsys.readouterr().err
