@@ -160,6 +160,18 @@ def test_damaged_inputs_are_one_line_naming_the_file(tmp_path, capsys):
         stats.load_dataset_statistics(tmp_path / "nonnum.json")
 
 
+def test_damaged_dataset_files_name_the_file(tfrecord_dir, tmp_path, capsys):
+    dataset = _copy(tfrecord_dir, tmp_path / "meta")
+    (dataset / "dataset_info.json").write_text('{"name": ')
+    one_line_error(capsys, "data", "stats", NAME, "--data-dir", tmp_path / "meta", "--no-cache",
+                   names=(str(dataset / "dataset_info.json"), "not valid JSON"))
+    fixtures.write_fixture(NAME, tmp_path / "ar", num_episodes=2, seed=1, num_steps=(5, 6))
+    shard = sorted((tmp_path / "ar" / NAME / "0.1.0").glob(f"{NAME}-train.array_record-*"))[0]
+    shard.write_bytes(shard.read_bytes()[:5000])
+    one_line_error(capsys, "data", "stats", NAME, "--data-dir", tmp_path / "ar", "--no-cache",
+                   names=(str(shard), f"dataset '{NAME}'", "episode 0", "cannot read record"))
+
+
 def test_damaged_safetensors_and_indexes_name_the_file(tmp_path):
     from safetensors.numpy import save_file
 
@@ -292,6 +304,10 @@ def test_batches_do_not_depend_on_the_worker_count_and_states_convert(tfrecord_d
     assert pipeline.state_at(state0["position"], 2)["iterators_in_use_states"] == [{"next_index": 6}] * 2
     with pytest.raises(pipeline.IteratorStateError, match="not a data pipeline iterator state"):
         resumed.set_state({"next_index": 3})
+    other_seed = iter(pipeline.build_pipeline(pipeline.dataclasses.replace(config, seed=5), process_index=0,
+                                              process_count=1))
+    with pytest.raises(pipeline.IteratorStateError, match=r"another record order \(seed: saved 0, now 5\)"):
+        other_seed.set_state(state0)
 
 
 UNGUARDED = """

@@ -84,8 +84,16 @@ def save_converted(out_dir: str | os.PathLike, kind: str, config: Any, state: An
 
         shutil.rmtree(params_dir)
     checkpointer = ocp.StandardCheckpointer()
-    checkpointer.save(params_dir, nnx.to_pure_dict(state))
-    checkpointer.wait_until_finished()
+    try:
+        checkpointer.save(params_dir, nnx.to_pure_dict(state))
+        checkpointer.wait_until_finished()
+    except OSError as err:
+        raise atomic.output_error(params_dir, err) from None
+    except ValueError:
+        raise
+    except Exception as err:  # noqa: BLE001 - orbax/tensorstore wrap disk errors in their own types
+        raise atomic.OutputError(f"cannot write {params_dir}: {type(err).__name__}: "
+                                 f"{str(err).splitlines()[0][:300] if str(err) else ''}") from None
     atomic.write_text(config_path, json.dumps({"kind": kind, "source": source,
                                                "config": dataclasses.asdict(config)}, indent=2))
     return out_dir

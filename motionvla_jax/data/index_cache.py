@@ -63,5 +63,8 @@ def load(path: Path | None) -> tuple[np.ndarray, dict[str, int], np.ndarray, np.
 def save(path: Path | None, lengths: np.ndarray, skipped: dict[str, int], q01: np.ndarray, q99: np.ndarray) -> None:
     if path is None:
         return
-    with atomic.atomic_path(path, ".npz") as tmp:  # a concurrent reader sees the old file or a whole new one
-        np.savez(tmp, lengths=np.asarray(lengths, np.int32), skips=json.dumps(skipped), q01=q01, q99=q99)
+    try:
+        with atomic.atomic_path(path, ".npz") as tmp:  # a concurrent reader sees the old file or a whole new one
+            np.savez(tmp, lengths=np.asarray(lengths, np.int32), skips=json.dumps(skipped), q01=q01, q99=q99)
+    except OSError as err:  # a cache is an optimization: an unwritable one costs a re-index next time, no more
+        logger.warning("index cache not written: %s", err)

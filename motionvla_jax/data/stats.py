@@ -116,7 +116,10 @@ def dataset_statistics(name: str, data_dir: str | os.PathLike, *, split: str = "
 
     entry = compute_statistics(episodes())
     entry["num_skipped_episodes"] = skipped
-    atomic.write_text(target, json.dumps(entry, indent=2))  # a concurrent reader never sees half a file
+    try:
+        atomic.write_text(target, json.dumps(entry, indent=2))  # a concurrent reader never sees half a file
+    except OSError as err:  # the cache only saves time: an unwritable one is said, not fatal
+        print(f"stats {name}: cache not written ({err})", file=stream)
     return entry
 
 
