@@ -259,6 +259,15 @@ def test_half_written_output_dirs_are_recognised_and_replaced(tfrecord_dir, tmp_
 def test_versions_and_shards_cannot_climb_out(tfrecord_dir, tmp_path, capsys):
     one_line_error(capsys, "data", "stats", NAME, "--data-dir", tfrecord_dir, "--version", "../../x",
                    names=("--version", "../../x", "MAJOR.MINOR.PATCH"))
+    dataset = _copy(tfrecord_dir, tmp_path / "climb")
+    info = json.loads((dataset / "dataset_info.json").read_text())
+    for split in info["splits"]:
+        split["filepathTemplate"] = "../../{DATASET}-{SPLIT}.{FILEFORMAT}-{SHARD_X_OF_Y}"
+    (dataset / "dataset_info.json").write_text(json.dumps(info))
+    for command in ("stats", "convert"):
+        extra = ["--out-dir", tmp_path / "out"] if command == "convert" else ["--no-cache"]
+        one_line_error(capsys, "data", command, NAME, "--data-dir", tmp_path / "climb", *extra,
+                       names=("dataset_info.json", "lies outside the dataset directory"))
     from safetensors.numpy import save_file
 
     from motionvla_jax.convert.safetensors_io import CheckpointFormatError, SafetensorsReader

@@ -16,7 +16,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 
 from motionvla_jax import atomic
-from motionvla_jax.data.sources import TFRecordShards, open_builder, scan_tfrecord, tfrecord_frame
+from motionvla_jax.data.sources import TFRecordShards, check_shards_inside, open_builder, scan_tfrecord, tfrecord_frame
 
 FORMAT_SUFFIX = {"array_record": "array_record", "tfrecord": "tfrecord"}
 
@@ -99,6 +99,8 @@ def convert_tfrecord_to_array_record(src_dir: str | os.PathLike, dst_dir: str | 
     builder = open_builder(src)
     name = builder.info.name
     splits = {s: [str(p) for p in builder.info.splits[s].filepaths] for s in builder.info.splits}
+    for paths in splits.values():
+        check_shards_inside(src, paths)
     total = sum(len(scan_tfrecord(p)) for paths in splits.values() for p in paths)
     progress = Progress(total, f"convert {name}", every_s=progress_every_s, stream=stream)
     lengths: dict[str, list[int]] = {}

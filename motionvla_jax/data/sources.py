@@ -177,6 +177,16 @@ def open_builder(path: Path):
                                    f"({type(err).__name__}: {err})") from None
 
 
+def check_shards_inside(dataset_path: Path, files) -> None:
+    """Refuses shard paths outside the dataset directory (a ``filepathTemplate`` with ``../`` or a symlink out):
+    reading a dataset never reads files elsewhere."""
+    root = os.path.realpath(dataset_path)
+    for file in files:
+        if os.path.commonpath([root, os.path.realpath(file)]) != root:
+            raise DatasetMetadataError(f"{Path(dataset_path) / 'dataset_info.json'}: shard {file} lies outside the "
+                                       "dataset directory (check filepathTemplate)")
+
+
 def _shard_files(split_info) -> list[tuple[str, int, int]]:
     """(file, first record, end) of each shard of one split, from its shard lengths."""
     try:
@@ -217,6 +227,8 @@ class EpisodeSource(Sequence):
         if missing:
             raise DatasetNotFoundError(f"{self.path}: no split {missing[0]!r}; available: {available}")
         self._split_files = [_shard_files(builder.info.splits[s]) for s in splits]
+        for files in self._split_files:
+            check_shards_inside(self.path, [file for file, _, _ in files])
         self._features = builder.info.features
         self._decoders = _image_skip_decoders(self._features)
         if self.file_format == "array_record":
