@@ -258,12 +258,12 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any], *, source: str = "config") -> TrainConfig:
         """The inverse of ``to_dict``; unknown keys and bad values name ``source`` and the field."""
+        from motionvla_jax.config_io import from_dict
+
         try:
-            return _from_dict(cls, data, "")
-        except TrainConfigError as err:
-            raise TrainConfigError(f"{source}: {err}") from None
-        except (TypeError, ValueError) as err:
-            raise TrainConfigError(f"{source}: {err}") from None
+            return from_dict(cls, data, source=source)
+        except ValueError as err:
+            raise TrainConfigError(str(err)) from None
 
     def resolved_mesh(self, num_devices: int) -> tuple[int, int, int]:
         return self.mesh.resolve(num_devices)
@@ -294,53 +294,9 @@ def validate_runtime(config: TrainConfig, *, num_devices: int, process_count: in
     return data, fsdp, model
 
 
-# --- JSON round trip -------------------------------------------------------------------------------------------
-
 def _to_jsonable(value: Any) -> Any:
     if isinstance(value, dict):
         return {k: _to_jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [_to_jsonable(v) for v in value]
     return value
-
-
-def _from_dict(cls, data: Any, prefix: str):
-    """Builds dataclass ``cls`` from JSON data, recursing into dataclass-typed fields; tuples come back as tuples."""
-    import typing
-
-    from motionvla_jax import motion
-
-    if not isinstance(data, dict):
-        raise TrainConfigError(f"{prefix or 'config'}: expected an object, got {type(data).__name__}")
-    hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(fields))
-    if unknown:
-        raise TrainConfigError(f"{prefix or 'config'}: unknown field(s) {unknown}")
-    values = {}
-    for name, raw in data.items():
-        path = f"{prefix}.{name}" if prefix else name
-        hint = hints[name]
-        if name == "motion_config" and raw is not None:  # a union of two configs: the method field picks it
-            kind = motion.FixedConfig if data.get("motion_method") == "fixed" else motion.AdaptiveConfig
-            values[name] = _from_dict(kind, raw, path)
-            continue
-        target = _dataclass_in(hint)
-        if target is not None and isinstance(raw, dict):
-            values[name] = _from_dict(target, raw, path)
-        elif isinstance(raw, list):
-            values[name] = tuple(tuple(v) if isinstance(v, list) else v for v in raw)
-        else:
-            values[name] = raw
-    return cls(**values)
-
-
-def _dataclass_in(hint: Any):
-    import typing
-
-    if dataclasses.is_dataclass(hint):
-        return hint
-    for arg in typing.get_args(hint):
-        if dataclasses.is_dataclass(arg):
-            return arg
-    return None

@@ -75,7 +75,8 @@ class StepTimer:
         self.flops_per_step = step_flops(config)
         devices = mesh.devices.flatten()
         peak, self.peak_source = device_peak_flops(devices[0])
-        self.peak = peak * len(devices)
+        # Host-platform CPU devices share the machine's cores: the measured matmul rate is already the whole host's.
+        self.peak = peak if devices[0].platform == "cpu" else peak * len(devices)
         self._last = time.perf_counter()
         self._steps = 0
         self._wait = 0.0
