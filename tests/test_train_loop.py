@@ -101,7 +101,7 @@ def test_sigterm_saves_and_the_same_command_resumes(full_run, data_dir, compile_
            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
     command = [sys.executable, "-m", "motionvla_jax.cli", "train", "tiny-finetune-libero_spatial", "--workdir",
                str(tmp_path), "--data-dir", data_dir, "--steps", str(STEPS), "--checkpoint.every", "4",
-               "--log.progress", "False"]
+               "--log.no-progress"]
     proc = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     metrics = tmp_path / "metrics.jsonl"
     deadline = time.monotonic() + 240

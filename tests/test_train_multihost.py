@@ -25,7 +25,7 @@ def test_two_processes_train_together_like_one(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     command = ["bash", str(ROOT / "launch" / "local_multihost.sh"), "2", "--devices-per-process", "4", "--",
                sys.executable, "-m", "motionvla_jax.cli", "train", "tiny-finetune-libero_spatial", "--workdir",
-               str(tmp_path / "two"), "--data-dir", str(data_dir), "--steps", str(STEPS), "--log.progress", "False"]
+               str(tmp_path / "two"), "--data-dir", str(data_dir), "--steps", str(STEPS), "--log.no-progress"]
     result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
     two = latest_rows(read_metrics(tmp_path / "two"))
