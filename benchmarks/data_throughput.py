@@ -148,35 +148,36 @@ def crc_cost(args) -> int:
         megabytes = 0.0
         for repeat in range(5):
             for verify in (True, False):
-                count, size, start = 0, 0, time.perf_counter()
+                count, size, start = 0, 0, time.process_time()
                 for name in names:
                     source = StandardSource(name, data_dir, "train", verify_crc=verify).raw
                     for part in source._parts:
                         for i in range(len(part)):
                             size += len(part[i])
                             count += 1
-                read[verify].append(count / (time.perf_counter() - start))
+                read[verify].append(count / (time.process_time() - start))
                 megabytes = size / 2**20
         config = pipeline.PipelineConfig(datasets=names, data_dir=data_dir, stage="finetune", batch_size=args.batch,
                                          seq_len=128, augment=True, read_threads=args.read_threads,
                                          log_every_s=3600.0)
         rates = {True: [], False: []}
-        for repeat in range(2):
+        for repeat in range(3):
             for verify in (True, False):
                 sources = {name: StandardSource(name, data_dir, "train", verify_crc=verify) for name in names}
                 pipe = pipeline.build_pipeline(config, sources=sources)
                 it = iter(pipe)
                 next(it)
-                start = time.perf_counter()
+                start = time.process_time()  # CPU seconds of this process: robust to other load on the machine
                 for _ in range(args.batches):
                     next(it)
-                rates[verify].append(args.batches * args.batch / (time.perf_counter() - start))
+                rates[verify].append(args.batches * args.batch / (time.process_time() - start))
                 it.close()
                 print(f"  pipeline crc={'on' if verify else 'off'} run {repeat + 1}: {rates[verify][-1]:.1f} "
-                      "samples/s", file=sys.stderr)
+                      "samples per CPU-second", file=sys.stderr)
     best = {k: max(v) for k, v in read.items()}
     print(f"\nTFRecord crc32c cost, {len(names)} datasets x {args.episodes} episodes x {args.steps} steps "
           f"({megabytes:.1f} MiB of records per pass), best of 5 alternating passes")
+    print("rates are per CPU-second of this process (robust to other load on the machine)")
     print(f"record reads: verify on {best[True]:.0f} records/s, off {best[False]:.0f} records/s "
           f"({100 * (1 - best[True] / best[False]):.1f}% slower with the check)")
     pipe_best = {k: max(v) for k, v in rates.items()}

@@ -149,8 +149,7 @@ def write_safetensors(
     """
     from safetensors.numpy import save_file
 
-    out_dir = os.fspath(out_dir)
-    os.makedirs(out_dir, exist_ok=True)
+    out_dir = os.fspath(atomic.ensure_dir(out_dir))
     # Readers prefer an index over model.safetensors: a leftover checkpoint here would be read instead of this one.
     stale = sorted(f for f in os.listdir(out_dir) if f.endswith((".safetensors", ".safetensors.index.json")))
     if stale:
