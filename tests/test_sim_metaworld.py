@@ -161,3 +161,11 @@ def test_evaluator_yields_named_values_and_motion_agreement():
     assert episodes[0].frames is not None and episodes[1].frames is None
     assert episodes[0].label != episodes[1].label
     assert evaluator.last.table()["tasks"][TASKS[0]]["episodes"] == 2
+
+
+def test_cli_bad_task_is_one_line(tmp_path, capsys):
+    from motionvla_jax.cli import main
+
+    assert main(["sim", "generate", "metaworld", "--tasks", "reach-v3,nope-v3", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nope-v3" in err[0] and err[0].startswith("motionvla sim generate: error:")

@@ -34,6 +34,7 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output directory (reused: a rerun resumes)")
     parser.add_argument("--steps", type=int, help="override the stage-2 steps (and stage-1 steps) of the mode")
     parser.add_argument("--eval-episodes", type=int, help="override the closed-loop initial states per task")
+    parser.add_argument("--arms", help="comma-separated arms to run (default: the mode's; action_only is required)")
     parser.add_argument("--no-server", action="store_true", help="evaluate every arm in process (no websocket arm)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
@@ -47,6 +48,10 @@ def run(args: argparse.Namespace) -> int:
         config = config.replace(stage1_steps=args.steps, stage2_steps=args.steps)
     if args.eval_episodes:
         config = config.replace(eval_episodes=args.eval_episodes)
+    if args.arms:
+        arms = tuple(a.strip() for a in args.arms.split(",") if a.strip())
+        server = config.server_arm if config.server_arm in arms else None
+        config = config.replace(arms=arms, server_arm=server)
     if args.no_server:
         config = config.replace(server_arm=None)
     metaworld.run(config, args.out, progress=not args.no_progress,

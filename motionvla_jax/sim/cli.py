@@ -74,9 +74,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
                            seed=mwe.EVAL_SEED if args.seed is None else args.seed,
                            max_steps=args.max_steps or ev.DEFAULT_MAX_STEPS)
     result = ev.evaluate(policy, config)
-    table = {task: {"success": r.success_rate, "ci95": list(r.ci95), "episodes": r.episodes}
-             for task, r in result.tasks.items()}
-    text = json.dumps({"tasks": table, "average": result.average}, indent=2)
+    text = json.dumps(result.table(), indent=2)
     if args.out:
         with open(args.out, "w") as f:
             f.write(text + "\n")
