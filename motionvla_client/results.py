@@ -16,8 +16,8 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
 from motionvla_client.errors import EvalError
-from motionvla_jax.atomic import write_text  # stdlib-only leaf: no jax
 from motionvla_client.stats import wilson_interval
+from motionvla_jax.atomic import write_text  # stdlib-only leaf: no jax
 
 
 @dataclasses.dataclass(frozen=True)
@@ -165,6 +165,25 @@ class EpisodeLog:
         with open(self.path, "a") as f:
             f.write(json.dumps(record.to_json()) + "\n")
         self.done[record.key()] = record
+
+
+def package_versions(names: Sequence[str]) -> dict:
+    """Installed versions of the simulator stack (None when absent), recorded with every result."""
+    from importlib import metadata
+
+    out: dict = {}
+    for name in names:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def write_outputs(out: Path, summary: Mapping, markdown: str) -> None:
+    """``results.json`` and ``results.md`` of a run (both atomic)."""
+    write_json(str(out / "results.json"), summary)
+    write_text(out / "results.md", markdown)
 
 
 def write_json(path: str, obj: Mapping) -> None:

@@ -18,9 +18,8 @@ Results as in ``libero.py``: episodes.jsonl (resumable), results.json, results.m
 from __future__ import annotations
 
 import dataclasses
-import os
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -180,15 +179,7 @@ def import_simpler():
 
 
 def simulator_versions() -> dict:
-    from importlib import metadata as md
-
-    out = {}
-    for name in ("simpler_env", "mani_skill2_real2sim", "sapien", "numpy", "openpi-client"):
-        try:
-            out[name] = md.version(name)
-        except md.PackageNotFoundError:
-            out[name] = None
-    return out
+    return R.package_versions(("simpler_env", "mani_skill2_real2sim", "sapien", "numpy", "openpi-client"))
 
 
 def evaluate(policy: PolicyLike, config: SimplerConfig, out_dir: str, *, label: str = "policy",
@@ -212,8 +203,7 @@ def evaluate(policy: PolicyLike, config: SimplerConfig, out_dir: str, *, label: 
                               extra={"label": label, "complete": complete, "protocol": config.to_json(),
                                      "deviations": config.deviations(), "policy": dict(policy.metadata),
                                      "control_hz": CONTROL_HZ, "versions": simulator_versions()})
-        R.write_json(str(out / "results.json"), summary)
-        (out / "results.md").write_text(render_markdown(summary))
+        R.write_outputs(out, summary, render_markdown(summary))
         return summary
 
     try:
@@ -232,11 +222,11 @@ def evaluate(policy: PolicyLike, config: SimplerConfig, out_dir: str, *, label: 
                     log.append(record)
                     successes += record.success
                     if config.videos:
-                        from motionvla_client.video import caption, write_gif
+                        from motionvla_client.video import write_episode
 
-                        frames = [caption(f, m) for f, m in zip(outcome.frames, outcome.motions + [""])]
                         tag = "success" if outcome.success else "failure"
-                        write_gif(str(out / "videos" / f"{task}_episode{k:02d}_{tag}.gif"), frames, fps=CONTROL_HZ)
+                        write_episode(str(out / "videos" / f"{task}_episode{k:02d}_{tag}.gif"), outcome.frames,
+                                      outcome.motions, fps=CONTROL_HZ)
                     bar.update(1)
                     bar.set_postfix(success=f"{successes}/{len(log.done)}", task=task)
             finally:

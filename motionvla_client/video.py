@@ -33,3 +33,8 @@ def write_gif(path: str, frames: Sequence[np.ndarray], fps: float) -> None:
     with atomic_path(path, suffix=".gif") as tmp:
         images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
                        duration=max(20, round(1000 / fps)), loop=0)
+
+
+def write_episode(path: str, frames: Sequence[np.ndarray], motions: Sequence[str], fps: float) -> None:
+    """One rollout: frame t captioned with the motion the policy generated at step t (the last frame has none)."""
+    write_gif(path, [caption(f, m) for f, m in zip(frames, [*motions, ""])], fps)

@@ -123,6 +123,9 @@ def _run_libero(args) -> int:
     def policy_for_suite(suite):  # connect on first use: the simulator starts while the server still compiles
         if not connections:
             connections.append(_connect(args))
+            if config.unnorm_check:  # one server, one unnorm_key: say now if a later suite cannot use it
+                for other in config.suites:
+                    libero.check_unnorm_key(other, connections[0].metadata, args.server)
         return connections[0]
 
     if args.checkpoint:
