@@ -156,8 +156,9 @@ def _check_entry(entry, path: Path, name: str) -> None:
 
 def save_dataset_statistics(statistics: dict[str, dict], path: str | os.PathLike) -> Path:
     """Write ``{dataset_name: entry}`` as ``dataset_statistics.json`` (a directory gets that file name)."""
+    text = os.fspath(path)
     path = Path(path)
-    if path.is_dir():
+    if path.is_dir() or text.endswith((os.sep, "/")):  # "out/" names a directory even before it exists
         path = path / "dataset_statistics.json"
     return atomic.write_text(path, json.dumps(statistics, indent=2))
 
