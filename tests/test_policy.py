@@ -156,6 +156,7 @@ def test_action_only_and_pretrain_checkpoints(model):
 
 
 def test_metadata_crop_and_input_errors(model, policy):
+    assert [policy.padded_length(n) for n in (1, 32, 33, 64, 100, 112)] == [32, 32, 64, 64, 112, 112]
     meta = policy.metadata
     assert meta["image_size"] == 28 and meta["unnorm_key"] == DATASET and meta["unnorm_keys"] == [DATASET]
     assert meta["control_hz"] == 20.0 and meta["generates_motion"] and meta["center_crop"] is False

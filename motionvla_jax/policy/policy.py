@@ -77,7 +77,7 @@ def _policy_step(graphdef, state, images, tokens, lengths, start_states, fsm, ke
     return out.tokens, out.num_tokens, out.finished
 
 
-@functools.lru_cache(maxsize=16)
+@functools.lru_cache(maxsize=64)
 def _program(graphdef, max_new_tokens: int, cache_size: int, greedy: bool):
     """The jitted step for one model graph and decode shape, shared by every policy of that graph (one compile)."""
     return jax.jit(functools.partial(_policy_step, graphdef, max_new_tokens=max_new_tokens, cache_size=cache_size,
@@ -116,7 +116,8 @@ class Policy:
 
     def __init__(self, model, config, statistics: Mapping[str, Any], *, unnorm_key: str | None = None,
                  tokenizer=None, temperature: float = 0.0, seed: int = 0, center_crop: bool | None = None,
-                 prompt_len: int | None = None, checkpoint: str | None = None, step: int | None = None):
+                 prompt_len: int | None = None, prompt_bucket: int = 32, checkpoint: str | None = None,
+                 step: int | None = None):
         data = config.data if hasattr(config, "data") else config  # TrainConfig or PipelineConfig
         self.config, self.data_config, self.model = config, data, model
         self.stage = data.stage
@@ -148,9 +149,12 @@ class Policy:
         self.max_new_tokens = self.grammar.max_new_tokens("motion")
         self._fsm = self.grammar.fsm()
         self._graphdef, self._state = nnx.split(model)
-        cache_size = vla.num_patches + self.prompt_len + self.max_new_tokens - 1
-        self._programs = {greedy: _program(self._graphdef, self.max_new_tokens, cache_size, greedy)
-                          for greedy in (True, False)}
+        if prompt_bucket < 1:
+            raise PolicyInputError(f"prompt_bucket must be >= 1, got {prompt_bucket}")
+        # Prompts are right-padded to a multiple of prompt_bucket (at most prompt_len): a handful of static shapes,
+        # each compiled once, instead of paying the whole training seq_len in every prefill.
+        self.prompt_bucket = int(prompt_bucket)
+        self._programs: dict[tuple[int, bool], Any] = {}
         self._base_key = jax.random.key(seed)
         self._calls = itertools.count()
         self.checkpoint, self.step = checkpoint, step
@@ -279,11 +283,13 @@ class Policy:
         batch = len(instructions)
         pixels = np.stack([self.prepare_image(im, field="image" if single else f"images[{b}]")
                            for b, im in enumerate(images)])
-        tokens = np.full((batch, self.prompt_len), QWEN.pad, np.int32)
+        prompts = [self.checked_prompt(instruction, motion, field="instruction" if single else f"instructions[{b}]")
+                   for b, (instruction, motion) in enumerate(zip(instructions, motions))]
+        width = self.padded_length(max(len(ids) for ids in prompts))
+        tokens = np.full((batch, width), QWEN.pad, np.int32)
         lengths = np.zeros(batch, np.int32)
         starts = np.zeros(batch, np.int32)
-        for b, (instruction, motion) in enumerate(zip(instructions, motions)):
-            ids = self.checked_prompt(instruction, motion, field="instruction" if single else f"instructions[{b}]")
+        for b, (ids, motion) in enumerate(zip(prompts, motions)):
             tokens[b, : len(ids)] = ids
             lengths[b] = len(ids)
             starts[b] = self.grammar.action_start if motion is not None or not self.generates_motion \
@@ -291,7 +297,7 @@ class Policy:
         t1 = time.perf_counter()
         key = jax.random.fold_in(self._base_key, next(self._calls))
         greedy = temperature == 0.0
-        out_tokens, counts, finished = self._programs[greedy](
+        out_tokens, counts, finished = self._program(width, greedy)(
             self._state, jnp.asarray(pixels), jnp.asarray(tokens), jnp.asarray(lengths), jnp.asarray(starts),
             self._fsm, key, jnp.float32(max(temperature, 1e-6)))
         out_tokens, counts, finished = np.asarray(out_tokens), np.asarray(counts), np.asarray(finished)
@@ -319,7 +325,18 @@ class Policy:
         return BatchResult(actions.astype(np.float32), texts, codes, ids, normalized.astype(np.float32), overridden,
                            counts, {})
 
+    def padded_length(self, length: int) -> int:
+        """The static prompt width a prompt of ``length`` tokens is padded to."""
+        return min(-(-length // self.prompt_bucket) * self.prompt_bucket, self.prompt_len)
+
+    def _program(self, width: int, greedy: bool):
+        key = (width, greedy)
+        if key not in self._programs:
+            cache_size = self.model.config.num_patches + width + self.max_new_tokens - 1
+            self._programs[key] = _program(self._graphdef, self.max_new_tokens, cache_size, greedy)
+        return self._programs[key]
+
     def compiled_programs(self) -> int:
-        """Programs compiled so far for this policy's step (one per batch size and greedy/sampling; shared with
-        other policies of the same model graph, prompt length and grammar)."""
-        return sum(program._cache_size() for program in self._programs.values())
+        """Programs compiled so far for this policy's step: one per (prompt bucket, batch size, greedy/sampling),
+        shared with other policies of the same model graph and grammar."""
+        return sum(program._cache_size() for program in set(self._programs.values()))
