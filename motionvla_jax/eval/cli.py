@@ -67,6 +67,18 @@ def _label(args) -> str:
     return args.server
 
 
+def _check_source(args) -> None:
+    """Arguments that only fit one policy source fail in one line before anything starts."""
+    from motionvla_client.adapter import parse_address
+    from motionvla_client.errors import EvalError
+
+    if args.server:
+        parse_address(args.server)  # a malformed address fails now, not after the simulator has started
+        if args.unnorm_key:
+            raise EvalError("--unnorm-key goes with --checkpoint; a server's key is set by "
+                            "`motionvla serve --unnorm-key KEY`")
+
+
 def _connect(args):
     from motionvla_client.adapter import ServerPolicy, parse_address
 
@@ -74,10 +86,11 @@ def _connect(args):
     return ServerPolicy(host, port, connect_timeout_s=args.connect_timeout)
 
 
-def _local_factory(checkpoint: str, unnorm_key: str | None, candidates):
+def _local_factory(checkpoint: str, unnorm_key: str | None, candidates, seed: int):
     """benchmark name -> in-process policy de-normalizing with that benchmark's statistics.
 
-    The checkpoint is loaded once; one ``Policy`` per statistics key shares the model and its compiled program.
+    The checkpoint is loaded once; one ``Policy`` per statistics key shares the model and its compiled program;
+    ``seed`` seeds its sampling (greedy by default, so it only matters with a temperature).
     Without ``--unnorm-key`` the key is the first of ``candidates(name)`` the checkpoint holds, else its only key
     (the benchmark's unnorm check then says it does not fit), else an error listing what it holds.
     """
@@ -100,7 +113,7 @@ def _local_factory(checkpoint: str, unnorm_key: str | None, candidates):
                             f"for {name}; pass --unnorm-key")
         if key not in cache:
             cache[key] = LocalPolicy(Policy(ckpt.model, ckpt.config, ckpt.statistics, unnorm_key=key,
-                                            checkpoint=str(ckpt.path), step=int(ckpt.step)))
+                                            checkpoint=str(ckpt.path), step=int(ckpt.step), seed=seed))
         return cache[key]
 
     return for_benchmark
@@ -114,10 +127,7 @@ def _run_libero(args) -> int:
         tasks=tuple(args.tasks) if args.tasks is not None else None, trials=args.trials,
         num_steps_wait=args.num_steps_wait, max_steps=args.max_steps, videos=args.videos,
         unnorm_check=not args.no_unnorm_check)
-    if args.server:
-        from motionvla_client.adapter import parse_address
-
-        parse_address(args.server)  # a malformed address fails now, not after the simulator has started
+    _check_source(args)
     connections: list = []  # the server holds one unnorm_key: one connection serves every suite
 
     def policy_for_suite(suite):  # connect on first use: the simulator starts while the server still compiles
@@ -129,7 +139,8 @@ def _run_libero(args) -> int:
         return connections[0]
 
     if args.checkpoint:
-        policy_for_suite = _local_factory(args.checkpoint, args.unnorm_key, libero.unnorm_candidates)
+        policy_for_suite = _local_factory(args.checkpoint, args.unnorm_key, libero.unnorm_candidates,
+                                          seed=config.seed)
     try:
         summary = libero.evaluate(policy_for_suite, config, args.out, label=_label(args),
                                   progress=not args.no_progress)
@@ -147,11 +158,13 @@ def _run_simpler(args) -> int:
     config = simpler.SimplerConfig(tasks=tuple(args.tasks) if args.tasks else tuple(simpler.TASKS),
                                    episodes=args.episodes, max_steps=args.max_steps, videos=args.videos,
                                    unnorm_check=not args.no_unnorm_check)
+    _check_source(args)
     simpler.import_simpler()  # fail before loading a model where SimplerEnv is missing
     if args.server:
         policy = _connect(args)
     else:
-        policy = _local_factory(args.checkpoint, args.unnorm_key, lambda _: simpler.BRIDGE_UNNORM_KEYS)("bridge")
+        policy = _local_factory(args.checkpoint, args.unnorm_key, lambda _: simpler.BRIDGE_UNNORM_KEYS,
+                                seed=0)("bridge")
     try:
         summary = simpler.evaluate(policy, config, args.out, label=_label(args), progress=not args.no_progress)
     finally:
