@@ -1,4 +1,16 @@
-"""Quality of the adaptive labeler against the ECoT-style fixed baseline on synthetic episodes with known truth.
+"""Quality of the adaptive labeler against the ECoT-style fixed baseline: on the physical benchmark (default) and on
+the kinematic synthetic generator (--synthetic).
+
+Physical (benchmarks/motion_physical/: robosuite OSC_POSE teleop sources at 20 Hz and Meta-World experts at 10 Hz,
+ground truth from the realized path by the benchmark's own annotator): per source and pooled, both input signals
+(actions, states), both methods, the fixed baseline's θ tuned per source on the scored split itself; --ablations
+scores the adaptive labeler with one mechanism changed at a time. The defaults were chosen on split "tune";
+the report is on the held-back split "test".
+
+    .venv/bin/python benchmarks/motion_quality.py [--split test] [--ablations] [--signals actions,states]
+    .venv/bin/python benchmarks/motion_quality.py --synthetic [--seed 1] [--episodes 16] [--ablations]
+
+Synthetic:
 
 Each condition is one synthetic "dataset" (motionvla_jax/motion/synthetic.py): an action scale, a control rate,
 a jitter level and a mix of fast/slow moves. The adaptive labeler runs with its defaults and statistics computed
@@ -18,12 +30,13 @@ import itertools
 import sys
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 
 from motionvla_jax.motion import AdaptiveConfig, FixedConfig, action_stats, label_batch
 from motionvla_jax.motion.segments import false_segments, step_accuracy
-from motionvla_jax.motion.synthetic import Condition, make_dataset, pad_episodes
+from motionvla_jax.motion.synthetic import SYNTHETIC_TUNED, Condition, make_dataset, pad_episodes
 
 ABLATIONS = {
     "smooth_s = 0 (no majority vote)": {"smooth_s": 0.0},
@@ -81,14 +94,102 @@ def evaluate(cond: Condition, seed: int, config: AdaptiveConfig, variants: dict[
             "ablations": ablations}
 
 
+def physical_ablations(config: AdaptiveConfig) -> dict[str, AdaptiveConfig]:
+    """One mechanism changed at a time (the paper's first, then this project's extensions)."""
+    one = config.mid_s
+    return {
+        "eq. 1 adaptive term on: beta = 0.1 s": replace(config, beta=0.1),
+        "eq. 1 adaptive term on: beta = 0.3 s": replace(config, beta=0.3),
+        "one window for fast, mid and slow (= mid_s)": replace(config, fast_s=one, mid_s=one, slow_s=one),
+        "no distinct fast window (fast_s = mid_s)": replace(config, fast_s=config.mid_s),
+        "no distinct slow window (slow_s = mid_s)": replace(config, slow_s=config.mid_s),
+        "T_base of eq. 1 = 0.02 (per-axis floors)": replace(config, axis_thresholds=(0.02,) * 6),
+        "lower gates (move 0.08, angle 0.06)": replace(config, move_threshold=0.08, angle_threshold=0.06),
+        "higher gates (move 0.16, angle 0.12)": replace(config, move_threshold=0.16, angle_threshold=0.12),
+        "per-dimension normalization (scale)": replace(config, normalization="scale"),
+        "literal affine normalization": replace(config, normalization="affine"),
+        "no majority vote (smooth_s = 0)": replace(config, smooth_s=0.0),
+        "extend = False": replace(config, extend=False),
+        "backward windows": replace(config, direction="backward"),
+        "no command-gap tolerance (gap_s = 0)": replace(config, gap_s=0.0),
+        "no controller-lag delay (delay_s = 0)": replace(config, delay_s=0.0),
+        "gripper look-ahead only (0.45 s, no behind)": replace(config, gripper_s=0.45, gripper_behind_s=0.0),
+        "last step not continued": replace(config, continue_last=False),
+    }
+
+
+def physical(args) -> int:
+    sys.path.insert(0, str(Path(__file__).resolve().parent / "motion_physical"))
+    import bench  # noqa: E402  (benchmarks/motion_physical/bench.py)
+
+    if not Path(args.data).is_file():
+        print(f"{args.data}: missing; run benchmarks/motion_physical/generate.py first", file=sys.stderr)
+        return 2
+    sources = bench.load(args.split, Path(args.data))
+    config = AdaptiveConfig()
+    signals = args.signals.split(",")
+    variants = physical_ablations(config) if args.ablations else {}
+    cols = ("exact", "move", "tilt", "rotate", "gripper", "tol", "nonstop", "overseg")
+    print(f"physical benchmark, split {args.split!r}: " + ", ".join(
+        f"{n} {sum(len(t) for t in s.truth)} steps at {s.fps:g} Hz" for n, s in sources.items()))
+    print(f"{'signal':<8} {'source':<11} {'method':<9} " + " ".join(f"{c:>7}" for c in cols) + "   θ rel")
+    pooled: dict = {}
+    start = time.perf_counter()
+    for sig in signals:
+        for name, src in sources.items():
+            adaptive = bench.scores(bench.label_adaptive(src, sig, config), src.truth, src.fps)
+            rel, fixed = bench.tuned_fixed(src, sig)
+            for method, acc, extra in (("adaptive", adaptive, ""), ("fixed", fixed, f"   {rel:.3g}")):
+                r = bench.rates(acc)
+                print(f"{sig:<8} {name:<11} {method:<9} " + " ".join(
+                    f"{r[c]:>7.3f}" if c == "overseg" else f"{r[c]:>7.1%}" for c in cols) + extra)
+                pooled.setdefault((sig, method, name in bench.TELEOP), []).append(acc)
+            for vname, cfg in variants.items():
+                acc = bench.scores(bench.label_adaptive(src, sig, cfg), src.truth, src.fps)
+                pooled.setdefault((sig, vname, name in bench.TELEOP), []).append(acc)
+        print(f"  [{sig} done, {time.perf_counter() - start:.0f}s]", file=sys.stderr, flush=True)
+    print()
+    for sig in signals:
+        for label_, keep in (("teleop", (True,)), ("all", (True, False))):
+            row = {}
+            for method in ("adaptive", "fixed"):
+                row[method] = bench.rates(bench.pool(a for t in keep for a in pooled.get((sig, method, t), [])))
+            a, f = row["adaptive"], row["fixed"]
+            print(f"{sig:<8} {label_:<7} adaptive exact {a['exact']:6.1%} non-stop {a['nonstop']:6.1%} "
+                  f"±0.1 s {a['tol']:6.1%} over-seg {a['overseg']:.2f} | fixed tuned per source exact "
+                  f"{f['exact']:6.1%} non-stop {f['nonstop']:6.1%} over-seg {f['overseg']:.2f} | "
+                  f"difference {100 * (a['exact'] - f['exact']):+.1f} points")
+    if variants:
+        print()
+        print(f"{'ablation (adaptive, exact match)':<48} " + " ".join(f"{s + ' teleop':>15} {s + ' all':>12}"
+                                                                       for s in signals))
+        for vname in ("adaptive (defaults)",) + tuple(variants):
+            key = "adaptive" if vname == "adaptive (defaults)" else vname
+            cells = []
+            for sig in signals:
+                tele = bench.rates(bench.pool(pooled[(sig, key, True)]))
+                every = bench.rates(bench.pool(pooled[(sig, key, True)] + pooled.get((sig, key, False), [])))
+                cells.append(f"{tele['exact']:>15.1%} {every['exact']:>12.1%}")
+            print(f"{vname:<48} " + " ".join(cells))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seed", type=int, default=1, help="data seed (the defaults were chosen on seed 0)")
-    parser.add_argument("--episodes", type=int, default=16, help="episodes per condition")
+    parser.add_argument("--synthetic", action="store_true", help="the kinematic synthetic generator instead")
+    parser.add_argument("--split", default="test", help="physical split: test (held back, default) or tune")
+    parser.add_argument("--signals", default="actions,states", help="physical: input signals to score")
+    parser.add_argument("--data", default=str(Path(__file__).resolve().parent / "motion_physical" /
+                                              "trajectories.npz"), help="physical benchmark file")
+    parser.add_argument("--seed", type=int, default=1, help="synthetic data seed (defaults were chosen on seed 0)")
+    parser.add_argument("--episodes", type=int, default=16, help="synthetic episodes per condition")
     parser.add_argument("--ablations", action="store_true", help="also score variants of the adaptive labeler")
     args = parser.parse_args(argv)
-    config = AdaptiveConfig()
+    if not args.synthetic:
+        return physical(args)
+    config = SYNTHETIC_TUNED  # this generator's truth is the command itself (see motion/synthetic.py)
     variants = {name: replace(config, **change) for name, change in ABLATIONS.items()} if args.ablations else {}
+    variants["the physical benchmark's defaults (AdaptiveConfig())"] = AdaptiveConfig()
     conds = conditions(args.episodes)
     rows, start = [], time.perf_counter()
     print(f"{'condition':<40} {'adaptive acc':>12} {'false seg':>9} {'fixed acc':>10} {'false seg':>9} "

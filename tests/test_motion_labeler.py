@@ -42,13 +42,13 @@ def test_roll_takes_priority_over_pitch_and_words_keep_their_order():
     actions[5:20, 5] = -0.5
     actions[15:, 6] = 0.0
     texts = codes_to_texts(label(actions, FPS, Q01, Q99))
-    assert texts[11] == "move forward right, tilt up, rotate clockwise, close gripper"
+    assert texts[14] == "move forward right, tilt up, rotate clockwise, close gripper"
 
 
 def test_gripper_word_comes_from_a_command_change_ahead():
     actions = np.zeros((20, 7))
     actions[:10, 6] = 1.0  # closes at step 10
-    config = AdaptiveConfig(gripper_s=0.3)
+    config = AdaptiveConfig(gripper_s=0.3, gripper_behind_s=0.0)
     codes = label(actions, FPS, Q01, Q99, config=config)
     assert np.flatnonzero(codes[:, 5]).tolist() == [7, 8, 9] and (codes[7:10, 5] == -1).all()
     back = label(actions, FPS, Q01, Q99, config=AdaptiveConfig(gripper_s=0.3, direction="backward"))
@@ -98,14 +98,17 @@ def _synthetic_actions(seed: int, fps: float = 10.0) -> np.ndarray:
 
 @settings(max_examples=25, deadline=None)
 @given(st.integers(0, 10_000), st.lists(st.floats(-3, 3), min_size=6, max_size=6),
-       st.sampled_from(["forward", "backward"]), st.booleans())
-def test_scaling_any_pose_dimension_leaves_every_label_unchanged(seed, log_scale, direction, random_walk):
+       st.sampled_from(["forward", "backward"]), st.booleans(), st.sampled_from(["group", "scale"]))
+def test_scaling_the_pose_leaves_every_label_unchanged(seed, log_scale, direction, random_walk, normalization):
+    # "scale" normalizes each dimension on its own: any dimension may be rescaled. "group" (the default) keeps the
+    # geometry of the position and of the rotation: x, y, z share one factor and roll, pitch, yaw another.
     rng = np.random.default_rng(seed)
     actions = rng.normal(size=(60, 7)) if random_walk else _synthetic_actions(seed)
     actions[:, 6] = (rng.random(len(actions)) < 0.5) if random_walk else actions[:, 6]
     scaled = actions.copy()
-    scaled[:, :6] *= 10.0 ** np.asarray(log_scale)
-    config = AdaptiveConfig(direction=direction)
+    factors = np.asarray(log_scale) if normalization == "scale" else np.repeat([log_scale[0], log_scale[3]], 3)
+    scaled[:, :6] *= 10.0 ** factors
+    config = AdaptiveConfig(direction=direction, normalization=normalization)
     want = label(actions, FPS, *action_stats(actions), config=config)
     got = label(scaled, FPS, *action_stats(scaled), config=config)
     np.testing.assert_array_equal(got, want)
@@ -162,7 +165,8 @@ def test_fixed_method_on_state_paths_matches_ecot(steps, seed):
     states[:, 3:6] *= 3
     states[:, 6] = rng.random(steps) < 0.5
     codes = label(from_states(states), 5.0, method="fixed")
-    np.testing.assert_array_equal(codes[:-1], np.array(ecot_labels(states.astype(np.float32).astype(np.float64))))
+    want = ecot_labels(states.astype(np.float32).astype(np.float64))
+    np.testing.assert_array_equal(codes, np.array(want + want[-1:]))  # ECoT repeats the last label
 
 
 def test_from_states_differences_pose_and_keeps_gripper():

@@ -41,9 +41,11 @@ def adaptive_configs(draw):
         axis_thresholds=(draw(st.sampled_from([0.0, 0.05])),) * 3 + (draw(st.sampled_from([0.0, 0.05])),) * 3,
         beta=draw(st.sampled_from([0.0, 0.1, 0.5])), axis_share=draw(st.sampled_from([0.3, 0.6])),
         gripper_threshold=draw(st.sampled_from([0.25, 0.5])), smooth_s=draw(st.sampled_from([0.0, 0.1, 0.35, 1.0])),
-        extend=draw(st.booleans()),
+        extend=draw(st.booleans()), gripper_behind_s=draw(st.sampled_from([0.0, 0.2, 0.5])),
+        gap_s=draw(st.sampled_from([0.0, 0.1, 0.3])), delay_s=draw(st.sampled_from([0.0, 0.1, 0.4])),
+        continue_last=draw(st.booleans()),
         direction=draw(st.sampled_from(["forward", "backward"])),
-        normalization=draw(st.sampled_from(["scale", "affine"])), clip=draw(st.sampled_from([0.5, 1.0])))
+        normalization=draw(st.sampled_from(["group", "scale", "affine"])), clip=draw(st.sampled_from([0.5, 1.0])))
 
 
 FPS = st.sampled_from([3.0, 5.0, 10.0, 15.0, 30.0])
@@ -63,10 +65,10 @@ def test_adaptive_equals_reference(actions, fps, stats, config):
 
 @settings(max_examples=120, deadline=None)
 @given(episodes(), st.sampled_from([0.125, 0.25, 0.5]), st.integers(1, 5), st.sampled_from([1.0, 2.0, 3.0]),
-       st.sampled_from([1.0, 10.0]), st.sampled_from([None, 0.25]))
-def test_fixed_equals_reference(actions, theta, lookahead, cap, divisor, grip):
+       st.sampled_from([1.0, 10.0]), st.sampled_from([None, 0.25]), st.booleans())
+def test_fixed_equals_reference(actions, theta, lookahead, cap, divisor, grip, repeat_last):
     config = FixedConfig(threshold=theta, lookahead=lookahead, l1_cap=cap, angle_divisor=divisor,
-                         gripper_threshold=grip)
+                         gripper_threshold=grip, repeat_last=repeat_last)
     np.testing.assert_array_equal(label(actions, 10.0, method="fixed", config=config),
                                   fixed_reference(actions, config))
 

@@ -5,7 +5,7 @@ import pytest
 
 from motionvla_jax.motion import FixedConfig, action_stats, label_batch
 from motionvla_jax.motion.segments import step_accuracy
-from motionvla_jax.motion.synthetic import Condition, make_dataset, pad_episodes
+from motionvla_jax.motion.synthetic import SYNTHETIC_TUNED, Condition, make_dataset, pad_episodes
 
 
 def test_episodes_are_reproducible_and_consistent_with_their_truth():
@@ -39,7 +39,8 @@ def test_adaptive_labels_clean_and_jittery_data_well_where_ecot_default_fails(fp
         cond = Condition("c", fps=fps, jitter=jitter, noise=noise, scale=1e-3, num_episodes=4)
         actions, truth, lengths = pad_episodes(make_dataset(cond, seed=3))
         q01, q99 = action_stats(np.concatenate([x[:n] for x, n in zip(actions, lengths)]))
-        adaptive = step_accuracy(label_batch(actions, lengths, fps, q01, q99), truth, lengths)
+        adaptive = step_accuracy(label_batch(actions, lengths, fps, q01, q99, config=SYNTHETIC_TUNED), truth,
+                                 lengths)
         fixed = step_accuracy(label_batch(actions, lengths, fps, method="fixed", config=FixedConfig()), truth,
                               lengths)
         assert adaptive >= floor, (jitter, adaptive)

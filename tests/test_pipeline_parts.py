@@ -218,7 +218,7 @@ def test_index_is_cached_on_disk_and_reused(tmp_path):
     source = CountingSource("viola", tmp_path, "train")
     first = pipeline.plan_dataset(config, "viola", source, skips.SkipCounter(["viola"]))
     assert CountingSource.reads == 3
-    path = index_cache.cache_file(source, "train", (pipeline.motion_signal, pipeline.motion.from_states))
+    path = index_cache.cache_file(source, "train", pipeline.motion_signal_code("states"))
     assert path is not None and path.is_file() and path.parent == source.raw.path
     again = pipeline.plan_dataset(config, "viola", source, skips.SkipCounter(["viola"]))
     assert CountingSource.reads == 3  # nothing read the second time

@@ -32,7 +32,8 @@ from motionvla_jax.batch import Batch
 from motionvla_jax.data import errors, index, index_cache, mixture, order, sharding, skips
 from motionvla_jax.data.episode import StandardEpisode
 from motionvla_jax.data.pipeline_config import PipelineConfig
-from motionvla_jax.data.records import BackendTokenizer, DatasetPlan, SampleLoader, Skipped, motion_signal
+from motionvla_jax.data.records import (BackendTokenizer, DatasetPlan, SampleLoader, Skipped, motion_signal,
+                                        motion_signal_code)
 from motionvla_jax.tokens import load_qwen_tokenizer
 
 __all__ = ["PipelineConfig", "Pipeline", "PipelineIterator", "build_pipeline", "record_seed"]
@@ -174,7 +175,9 @@ def plan_dataset(config: PipelineConfig, name: str, source: Sequence, counter: s
     from motionvla_jax.data import registry
 
     spec = registry.get(name)
-    cache = index_cache.cache_file(source, config.split, (motion_signal, motion.from_states))
+    labeler = config.labeler_for(name)
+    signal = spec.motion_signal if labeler.signal == "auto" else labeler.signal
+    cache = index_cache.cache_file(source, config.split, motion_signal_code(signal))  # holds the signal's q01/q99
     cached = index_cache.load(cache)
     if cached is not None and not (config.strict and cached[1]):  # strict: re-read to raise the real error
         lengths, skipped, q01, q99 = cached
@@ -187,7 +190,7 @@ def plan_dataset(config: PipelineConfig, name: str, source: Sequence, counter: s
 
         def load(episode: int) -> StandardEpisode:
             loaded = source[episode]
-            signals.append(motion_signal(loaded))  # the labeler's input, for its q01/q99
+            signals.append(motion_signal(loaded, signal))  # the labeler's input, for its q01/q99
             return loaded
 
         before = {r: counter.get(name, r) for r in skips.REASONS}
@@ -201,7 +204,8 @@ def plan_dataset(config: PipelineConfig, name: str, source: Sequence, counter: s
                          f"({counter.total(name)} episodes skipped: {counter.summary()})")
     return DatasetPlan(name=name, fps=float(spec.fps), index=built,
                        action_statistics=_action_statistics(config, name, config.strict),
-                       motion_q01=np.asarray(q01, np.float32), motion_q99=np.asarray(q99, np.float32))
+                       motion_q01=np.asarray(q01, np.float32), motion_q99=np.asarray(q99, np.float32),
+                       motion_signal=signal, labeler=labeler)
 
 
 def _open_sources(config: PipelineConfig, names: Sequence[str]) -> list[Sequence]:

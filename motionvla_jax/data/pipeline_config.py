@@ -9,6 +9,79 @@ from motionvla_jax.data.augment import AugmentConfig
 from motionvla_jax.tokens import STAGES, PromptConfig
 
 MOTION_METHODS = ("adaptive", "fixed")
+MOTION_SIGNALS = ("auto", "states", "actions")
+
+
+@dataclasses.dataclass(frozen=True)
+class MotionLabeler:
+    """How one dataset of a mixture gets its motion labels (the paper tuned its fixed baseline per dataset).
+
+    method / config: the labeler and its config (None = its defaults). signal: what it reads: "states" the
+    realized end-effector path (the dataset must record it), "actions" the standardized actions, "auto" the
+    registry's choice for the dataset (its path where recorded, except where its actions are the path's own
+    deltas, as Bridge's). fixed_relative_threshold: fixed method only: θ = this x the dataset's typical translation
+    step, max over x, y, z of (q99 - q01) / 2 of the labeler's input (so one number serves datasets in metres,
+    centimetres or [-1, 1] commands); it replaces config.threshold. Plain JSON objects and lists are accepted.
+    """
+
+    method: str = "adaptive"
+    config: motion.AdaptiveConfig | motion.FixedConfig | None = None
+    signal: str = "auto"
+    fixed_relative_threshold: float | None = None
+
+    def __post_init__(self):
+        if self.method not in MOTION_METHODS:
+            raise ValueError(f"MotionLabeler.method must be one of {MOTION_METHODS}, got {self.method!r}")
+        expected = motion.AdaptiveConfig if self.method == "adaptive" else motion.FixedConfig
+        if isinstance(self.config, dict):
+            known = {f.name for f in dataclasses.fields(expected)}
+            unknown = sorted(set(self.config) - known)
+            if unknown:
+                raise ValueError(f"MotionLabeler.config: unknown {expected.__name__} field(s) {unknown}")
+            object.__setattr__(self, "config", expected(**{k: tuple(v) if isinstance(v, list) else v
+                                                           for k, v in self.config.items()}))
+        if self.config is not None and not isinstance(self.config, expected):
+            raise ValueError(f"MotionLabeler.config must be a {expected.__name__} for method {self.method!r}, got "
+                             f"{type(self.config).__name__}")
+        if self.signal not in MOTION_SIGNALS:
+            raise ValueError(f"MotionLabeler.signal must be one of {MOTION_SIGNALS}, got {self.signal!r}")
+        rel = self.fixed_relative_threshold
+        if rel is not None and (self.method != "fixed" or not (isinstance(rel, (int, float)) and rel > 0)):
+            raise ValueError(f"MotionLabeler.fixed_relative_threshold must be None, or a number > 0 with method "
+                             f"'fixed'; got {rel!r} with method {self.method!r}")
+
+    def fixed_config(self, q01, q99) -> motion.FixedConfig | None:
+        """The fixed method's config with θ resolved from the dataset's statistics of the labeler's input."""
+        import numpy as np
+
+        config = self.config
+        if self.method != "fixed" or self.fixed_relative_threshold is None:
+            return config
+        half_range = (np.asarray(q99, np.float64)[:3] - np.asarray(q01, np.float64)[:3]) / 2
+        unit = float(half_range.max()) if half_range.max() > 0 else 1.0
+        return dataclasses.replace(config or motion.FixedConfig(), threshold=self.fixed_relative_threshold * unit)
+
+
+def _as_labelers(value, datasets: tuple[str, ...]) -> tuple[tuple[str, MotionLabeler], ...]:
+    """`motion_labelers` from a mapping or pairs of (dataset, MotionLabeler or its JSON object), checked."""
+    items = value.items() if isinstance(value, dict) else value
+    out = []
+    for item in items:
+        if not (isinstance(item, (tuple, list)) and len(item) == 2 and isinstance(item[0], str)):
+            raise ValueError(f"PipelineConfig.motion_labelers: expected (dataset, labeler) pairs, got {item!r}")
+        name, labeler = item
+        if isinstance(labeler, dict):
+            labeler = MotionLabeler(**labeler)
+        if not isinstance(labeler, MotionLabeler):
+            raise ValueError(f"PipelineConfig.motion_labelers[{name!r}]: expected a MotionLabeler or its JSON object, "
+                             f"got {type(labeler).__name__}")
+        if name not in datasets:
+            raise ValueError(f"PipelineConfig.motion_labelers names {name!r}, which is not in datasets {datasets}")
+        out.append((name, labeler))
+    names = [n for n, _ in out]
+    if len(set(names)) != len(names):
+        raise ValueError(f"PipelineConfig.motion_labelers names a dataset twice: {names}")
+    return tuple(out)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,6 +111,9 @@ class PipelineConfig:
     prefetch: int = 4  # records buffered by the reader, batches buffered per worker
     motion_method: str = "adaptive"
     motion_config: motion.AdaptiveConfig | motion.FixedConfig | None = None
+    # Per-dataset labelers, (dataset, MotionLabeler) pairs (or a {dataset: {...}} mapping); a dataset not named
+    # here is labelled with motion_method / motion_config from the registry's signal.
+    motion_labelers: tuple[tuple[str, MotionLabeler], ...] = ()
     statistics_path: str | None = None  # dataset_statistics.json; None = computed once and cached by data.stats
     tokenizer_path: str | None = None  # Qwen2.5 tokenizer dir; None = the shipped BPE files
     prompt_config: PromptConfig = PromptConfig()
@@ -76,8 +152,16 @@ class PipelineConfig:
         if self.motion_config is not None and not isinstance(self.motion_config, expected):
             raise ValueError(f"PipelineConfig.motion_config must be a {expected.__name__} for method "
                              f"{self.motion_method!r}, got {type(self.motion_config).__name__}")
+        object.__setattr__(self, "motion_labelers", _as_labelers(self.motion_labelers, self.datasets))
         if not self.log_every_s > 0:
             raise ValueError(f"PipelineConfig.log_every_s must be > 0, got {self.log_every_s}")
+
+    def labeler_for(self, dataset: str) -> MotionLabeler:
+        """The motion labeler of one dataset of the mixture."""
+        for name, labeler in self.motion_labelers:
+            if name == dataset:
+                return labeler
+        return MotionLabeler(method=self.motion_method, config=self.motion_config)
 
     @property
     def cache_episodes(self) -> int:

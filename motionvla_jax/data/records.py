@@ -23,7 +23,7 @@ from motionvla_jax.data import augment as image_ops
 from motionvla_jax.data import errors, index, skips
 from motionvla_jax.data.episode import StandardEpisode
 from motionvla_jax.data.normalize import normalize_actions
-from motionvla_jax.data.pipeline_config import PipelineConfig
+from motionvla_jax.data.pipeline_config import MotionLabeler, PipelineConfig
 from motionvla_jax.tokens import QWEN, ActionTokenizer, PromptBuilder
 
 logger = logging.getLogger(__name__)
@@ -39,6 +39,8 @@ class DatasetPlan:
     action_statistics: Mapping[str, Any]  # the OpenVLA "action" entry: q01, q99, min, max, mask
     motion_q01: np.ndarray  # quantiles of the labeler's input signal (state deltas or actions)
     motion_q99: np.ndarray
+    motion_signal: str = "states"  # the labeler's input, resolved: "states" (the path where recorded) or "actions"
+    labeler: MotionLabeler | None = None  # None = PipelineConfig.labeler_for(name)
 
 
 class Skipped(NamedTuple):
@@ -48,17 +50,34 @@ class Skipped(NamedTuple):
     reason: str
 
 
-def motion_signal(episode: StandardEpisode) -> np.ndarray:
-    """The labeler's input: differenced end-effector states where the dataset has them, else the actions."""
-    if episode.states is not None:
-        return motion.from_states(episode.states, source=episode.dataset, episode=_int_or_none(episode.episode))
+def motion_signal(episode: StandardEpisode, signal: str = "states") -> np.ndarray:
+    """The labeler's input: with "states", the realized path where the episode records it (`motion.state_signal`:
+    position steps and base-frame rotation steps of the end-effector state, the gripper command), else, and with
+    "actions", the standardized actions (Bridge's are already its state deltas)."""
+    if signal == "states" and episode.states is not None:
+        return motion.state_signal(episode.states[:, :3], episode.actions, episode.states[:, 3:6],
+                                   source=episode.dataset, episode=_int_or_none(episode.episode))
     return episode.actions
 
 
+def _reads_actions() -> None:
+    """Part of the index-cache key of datasets labelled from their actions (the cached q01/q99 differ)."""
+
+
+def motion_signal_code(signal: str) -> tuple:
+    """The functions whose source text keys the index cache, which holds the q01/q99 of the labeler's input."""
+    from motionvla_jax.motion.rotation import rotation_steps
+
+    code = (motion_signal, motion.from_states, motion.state_signal, rotation_steps)
+    return code + ((_reads_actions,) if signal == "actions" else ())
+
+
 def episode_motion_codes(episode: StandardEpisode, plan: DatasetPlan, config: PipelineConfig) -> np.ndarray:
-    """int8 [T, 6] motion codes of one standardized episode: the labeler run on the whole episode."""
-    return motion.label(motion_signal(episode), plan.fps, plan.motion_q01, plan.motion_q99,
-                        method=config.motion_method, config=config.motion_config, source=plan.name,
+    """int8 [T, 6] motion codes of one standardized episode: the dataset's labeler run on the whole episode."""
+    labeler = plan.labeler if plan.labeler is not None else config.labeler_for(plan.name)
+    settings = labeler.fixed_config(plan.motion_q01, plan.motion_q99) if labeler.method == "fixed" else labeler.config
+    return motion.label(motion_signal(episode, plan.motion_signal), plan.fps, plan.motion_q01, plan.motion_q99,
+                        method=labeler.method, config=settings, source=plan.name,
                         episode=_int_or_none(episode.episode))
 
 

@@ -41,6 +41,9 @@ class DatasetSpec:
     standardize_fn: StandardizeFn
     action_encoding: str = "EEF_POS"
     notes: str = ""
+    # The motion labeler's input by default: "states" labels the realized end-effector path where the episode
+    # records it (else the actions); "actions" the standardized actions (Bridge: they are its state deltas).
+    motion_signal: str = "states"
 
     def __post_init__(self):
         if not self.name or not self.versions:
@@ -49,6 +52,9 @@ class DatasetSpec:
             raise ValueError(f"DatasetSpec {self.name!r}: fps must be positive, got {self.fps}")
         if not callable(self.standardize_fn):
             raise ValueError(f"DatasetSpec {self.name!r}: standardize_fn must be callable")
+        if self.motion_signal not in ("states", "actions"):
+            raise ValueError(f"DatasetSpec {self.name!r}: motion_signal must be 'states' or 'actions', got "
+                             f"{self.motion_signal!r}")
 
     def standardize(self, raw_episode: Mapping[str, Any], episode: int | str) -> StandardEpisode:
         """Raw tfds episode -> ``StandardEpisode``. Raises a ``DataError`` subclass on bad content."""
@@ -158,13 +164,17 @@ def standardize_bridge_orig(steps: StepTable) -> Standardized:
     if len(a) < 2:
         return Standardized(np.zeros((0, 7), np.float32), None, slice(1, 1))
     gripper = tr.binarize_gripper(a[:, 6])
+    # OpenVLA's binarize_gripper_actions scans backwards from the raw last value, so in-between values after the
+    # last decided step keep it (binarize_gripper alone would make them 0, "closed").
+    decided = np.flatnonzero((a[:, 6] > 0.95) | (a[:, 6] < 0.05))
+    gripper[(decided[-1] + 1) if decided.size else 0:] = a[-1, 6]
     actions = _cat(state[1:, :6] - state[:-1, :6], gripper[:-1])
     return Standardized(actions, _state(state[:-1, :3], state[:-1, 3:6], actions), slice(1, len(steps) - 1))
 
 
-def _spec(name, version, fps, image_key, instruction_key, fn, notes=""):
+def _spec(name, version, fps, image_key, instruction_key, fn, notes="", motion_signal="states"):
     return DatasetSpec(name=name, versions=(version,), fps=fps, image_key=image_key, instruction_key=instruction_key,
-                       standardize_fn=fn, notes=notes)
+                       standardize_fn=fn, notes=notes, motion_signal=motion_signal)
 
 
 _OXE_INSTRUCTION = "observation/natural_language_instruction"
@@ -187,7 +197,8 @@ _SPECS = [
             "gripper clip + invert; state orientation is axis-angle -> euler; images rotated 180 deg")
       for suite in ("spatial", "object", "goal", "10")],
     _spec("bridge_orig", "1.0.0", 5, "observation/image_0", "language_instruction", standardize_bridge_orig,
-          "drop first step; binarize gripper; xyz/rpy relabelled from state deltas; drop last step"),
+          "drop first step; binarize gripper; xyz/rpy relabelled from state deltas; drop last step",
+          motion_signal="actions"),  # its actions are state[t+1] - state[t]: the last kept step keeps its motion
 ]
 _REGISTRY: dict[str, DatasetSpec] = {spec.name: spec for spec in _SPECS}
 

@@ -5,7 +5,7 @@ Pure numpy; imports nothing else of the package. See docs/motion.md.
 
 from motionvla_jax.motion.config import AdaptiveConfig, FixedConfig, window_steps
 from motionvla_jax.motion.errors import MotionInputError
-from motionvla_jax.motion.labeler import from_states, label, label_batch
+from motionvla_jax.motion.labeler import from_states, label, label_batch, state_signal
 from motionvla_jax.motion.normalize import action_stats
 from motionvla_jax.motion.text import CODE_FIELDS, code_to_text, codes_to_texts, text_to_code
 
@@ -20,6 +20,7 @@ __all__ = [
     "from_states",
     "label",
     "label_batch",
+    "state_signal",
     "text_to_code",
     "window_steps",
 ]

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from motionvla_jax.motion.config import AdaptiveConfig, half_width_steps, window_steps
+from motionvla_jax.motion.fixed import repeat_last_code
 from motionvla_jax.motion.normalize import pose_scale
 from motionvla_jax.motion.windows import SlidingWindows, shift_steps
 
@@ -53,7 +54,10 @@ class AdaptivePlan:
     w_slow: int
     tau: int
     w_grip: int
+    w_grip_behind: int  # forward only: g[min(t + w_grip, L-1)] - g[max(t - w_grip_behind, 0)]
     half: int  # majority vote over t - half .. t + half; 0 = off
+    gap: int  # a group moves at s when it moved at any of s - gap .. s (the every-step tests)
+    delay: int  # pose words of t are computed at t - delay
     slope: np.ndarray  # [6] u = x * slope - offset
     offset: np.ndarray
     gate2_fast: np.ndarray  # [4] (2 T_g)^2: the fast window fires above it
@@ -70,7 +74,7 @@ class AdaptivePlan:
     @property
     def pad(self) -> int:
         """Zero rows between episodes in a chunk: no window reaches from one episode into the next."""
-        return max(self.w_slow, self.tau, 2 * self.half + 1)
+        return max(self.w_slow, self.tau, 2 * self.half + 1, self.gap + 1, self.delay + 1)
 
 
 def adaptive_plan(config: AdaptiveConfig, fps: float, q01: np.ndarray, q99: np.ndarray) -> AdaptivePlan:
@@ -79,7 +83,9 @@ def adaptive_plan(config: AdaptiveConfig, fps: float, q01: np.ndarray, q99: np.n
     slope, offset = pose_scale(q01, q99, config.normalization, F32)
     return AdaptivePlan(
         fps=fps, w_fast=w_fast, w_mid=w_mid, w_slow=w_slow, tau=window_steps(config.tau_s, fps),
-        w_grip=window_steps(config.gripper_s, fps), half=half_width_steps(config.smooth_s, fps),
+        w_grip=window_steps(config.gripper_s, fps), w_grip_behind=half_width_steps(config.gripper_behind_s, fps),
+        half=half_width_steps(config.smooth_s, fps), gap=half_width_steps(config.gap_s, fps),
+        delay=half_width_steps(config.delay_s, fps),
         slope=slope, offset=offset, gate2_fast=((2.0 * gate) ** 2).astype(F32), gate2=(gate ** 2).astype(F32),
         floor2=((gate / (2.0 * w_slow / fps)) ** 2).astype(F32), base=np.asarray(config.axis_thresholds, F32),
         beta=F32(config.beta), share2=F32(config.axis_share ** 2))
@@ -190,6 +196,8 @@ def _label_chunk(x: np.ndarray, lengths: np.ndarray, plan: AdaptivePlan, config:
     speed2 = group_sq(u, group, scratch.get("sq", u.shape, F32))
     for k, floor2 in ((0, plan.floor2), (1, np.zeros(4, F32))):
         steady = speed2 > floor2[:, None]
+        if plan.gap:  # moved at any of s - gap .. s (padding steps never move, so nothing leaks across episodes)
+            steady = shift_steps(SlidingWindows(steady, np.logical_or).window(plan.gap + 1), plan.gap, False)
         steady |= outside  # steps past the end do not stop a truncated window
         fired[k] &= backward_shift(SlidingWindows(steady, np.logical_and).window(windows[k]), windows[k], False)
 
@@ -238,18 +246,29 @@ def _label_chunk(x: np.ndarray, lengths: np.ndarray, plan: AdaptivePlan, config:
     words *= valid  # steps past the end carry no word and no vote
     if plan.half:
         _majority(words, plan.half, remaining, body)
+    if plan.delay:  # with zero words on the padding before each episode, the first `delay` steps become stop
+        words *= valid  # (the vote may have written into the padding)
+        words[...] = shift_steps(words, plan.delay, 0)
+        words *= valid
 
     # Gripper: the change of the command over the look-ahead, in the input's precision (float64 at most).
     grip = x[..., 6].astype(np.float64)
     w = plan.w_grip
     edge = np.empty((nb, steps + w))
-    if forward:  # g[min(t + w, L - 1)] - g[t]
+    if forward:  # g[min(t + w, L - 1)] - g[max(t - wb, 0)]
         edge[:, :steps] = grip
         last = grip[np.arange(nb), lengths - 1]
         edge[:, steps:] = last[:, None]
         for j in short:
             edge[j, lengths[j]:] = last[j]
-        change = edge[:, w:] - grip
+        wb = plan.w_grip_behind
+        if wb:
+            behind = np.empty((nb, steps))
+            behind[:, wb:] = grip[:, :max(steps - wb, 0)]
+            behind[:, :wb] = grip[:, :1]
+            change = edge[:, w:] - behind
+        else:
+            change = edge[:, w:] - grip
     else:  # g[t] - g[max(t - w, 0)]
         edge[:, w:] = grip
         edge[:, :w] = grip[:, :1]
@@ -262,6 +281,8 @@ def _label_chunk(x: np.ndarray, lengths: np.ndarray, plan: AdaptivePlan, config:
         out[..., i] = planes[i]
     for j in short:
         out[j, lengths[j]:] = 0
+    if config.continue_last:
+        repeat_last_code(out, lengths)
 
 
 def _majority(words: np.ndarray, half: int, remaining: np.ndarray, body) -> None:

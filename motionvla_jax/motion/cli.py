@@ -37,6 +37,11 @@ def _add_input(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fps", type=float, default=None, help="control frequency in Hz (default: the npz's fps)")
     parser.add_argument("--stats", default=None, help="statistics JSON (default: computed from the input)")
     parser.add_argument("--stats-key", default=None, help="dataset name inside an OpenVLA dataset_statistics.json")
+    parser.add_argument("--signal", choices=("actions", "states"), default="actions",
+                        help="what to label: the actions (default), or the realized end-effector path: the npz then "
+                             "holds eef_pos [N, 3] (metres, base frame) and optionally eef_euler [N, 3] (radians; "
+                             "without it rotation words come from the actions); --stats must then be the statistics "
+                             "of that signal")
 
 
 def _inputs(args):
@@ -46,7 +51,7 @@ def _inputs(args):
     from motionvla_jax.motion.labeler import check_fps
     from motionvla_jax.motion.normalize import action_stats
 
-    episodes = load_episode_file(args.input)
+    episodes = load_episode_file(args.input, signal=getattr(args, "signal", "actions"))
     if args.fps is None and episodes.fps is None:
         raise MotionInputError(f"{args.input}: no 'fps' field in the file; pass --fps")
     fps = check_fps(args.fps if args.fps is not None else episodes.fps, "--fps")

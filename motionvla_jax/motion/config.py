@@ -3,7 +3,8 @@
 Durations are in seconds and become steps through the dataset's control frequency (`window_steps`), so a 5 Hz
 and a 20 Hz dataset behave the same in time. The adaptive labeler works on normalized actions (see
 `normalize.py`); its thresholds are in *normalized seconds*: moving at the dataset's q99 step for one second
-covers 1.0. The defaults come from `benchmarks/motion_quality.py` (numbers and reasons in docs/motion.md).
+covers 1.0. The defaults were chosen on the physical benchmark's tune split (benchmarks/motion_physical/tune.py) and are
+reported on its held-back split by `benchmarks/motion_quality.py` (numbers and reasons in docs/motion.md).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 Direction = Literal["forward", "backward"]
-NormalizationMode = Literal["scale", "affine"]
+NormalizationMode = Literal["group", "scale", "affine"]
 
 
 def _check(cond: bool, cls: str, msg: str) -> None:
@@ -37,6 +38,8 @@ class AdaptiveConfig:
 
     fast_s, mid_s, slow_s: window lengths Δt_f, Δt_m, Δt_s (s). tau_s: the threshold window τ of eq. 1 (s).
     gripper_s: how far ahead (or back) a gripper command change is seen (s).
+    gripper_behind_s: forward windows only: the word also stays this long after the change (s; 0 = never). The
+      guide puts the word on about 0.1 s before and 0.15 s after the step where the command takes its new value.
     move_threshold: the predefined T of eqs. 2-5 on the position's displacement norm (normalized seconds).
     angle_threshold: the same T for each of roll, pitch and yaw, which are detected as 1-D paths.
     axis_thresholds: T_base_i of eq. 1 for x, y, z, roll, pitch, yaw (normalized seconds).
@@ -48,26 +51,39 @@ class AdaptiveConfig:
     extend: a mid or slow window that fires labels every step it spans, not only its first (forward) step.
     direction: "forward" windows start at step t (the label describes the upcoming motion); "backward" windows
       end at step t (the paper's literal notation).
-    normalization: "scale" keeps zero at zero (x * 2 / (q99 - q01)); "affine" is the literal OpenVLA map
-      2 (x - q01) / (q99 - q01) - 1. clip: normalized values are clipped to [-clip, clip].
+    normalization: "group" (default) one slope 2 / span for x, y, z and one for roll, pitch, yaw, the span being the
+      widest q99 - q01 of the group (keeps the path's geometry); "scale" keeps zero at zero per dimension
+      (x * 2 / (q99 - q01)); "affine" is the literal OpenVLA map 2 (x - q01) / (q99 - q01) - 1. clip: normalized
+      values are clipped to [-clip, clip].
+    gap_s: command gaps up to this long (s) do not break the every-step tests of the mid and slow windows: a
+      step counts as moving when its group moved at it or at any of the round(gap_s * fps) steps before it (an
+      extension: key pulse trains drive an arm that never comes to rest between pulses; 0 = the paper's test).
+    delay_s: the pose words of step t are those computed at step t - round(delay_s * fps) (the first steps are
+      stop): a command moves the hand only after the controller's lag (an extension for action input; 0 = off).
+    continue_last: the last step of an episode copies the code of the step before it (the annotation guide: the
+      last step continues the final motion; ECoT does the same). A state path has no motion after its last state.
     """
 
-    fast_s: float = 0.25
-    mid_s: float = 0.27
-    slow_s: float = 0.9
-    tau_s: float = 0.7
-    gripper_s: float = 0.45
-    move_threshold: float = 0.15
-    angle_threshold: float = 0.16
-    axis_thresholds: tuple[float, float, float, float, float, float] = (0.04, 0.04, 0.04, 0.01, 0.01, 0.01)
-    beta: float = 0.03
-    axis_share: float = 0.33
+    fast_s: float = 0.1
+    mid_s: float = 0.22
+    slow_s: float = 0.3
+    tau_s: float = 0.3
+    gripper_s: float = 0.1
+    gripper_behind_s: float = 0.2
+    move_threshold: float = 0.12
+    angle_threshold: float = 0.085
+    axis_thresholds: tuple[float, float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    beta: float = 0.0
+    axis_share: float = 0.32
     gripper_threshold: float = 0.5
-    smooth_s: float = 0.35
+    smooth_s: float = 0.16
     extend: bool = True
     direction: Direction = "forward"
-    normalization: NormalizationMode = "scale"
+    normalization: NormalizationMode = "group"
     clip: float = 1.0
+    gap_s: float = 0.26
+    delay_s: float = 0.035
+    continue_last: bool = True
 
     def __post_init__(self) -> None:
         name = type(self).__name__
@@ -75,6 +91,11 @@ class AdaptiveConfig:
             value = getattr(self, field)
             _check(math.isfinite(value) and value > 0, name,
                    f"{field} must be a positive number of seconds, got {value!r}")
+        _check(math.isfinite(self.gripper_behind_s) and self.gripper_behind_s >= 0, name,
+               f"gripper_behind_s must be >= 0 seconds, got {self.gripper_behind_s!r}")
+        for field in ("gap_s", "delay_s"):
+            value = getattr(self, field)
+            _check(math.isfinite(value) and value >= 0, name, f"{field} must be >= 0 seconds, got {value!r}")
         _check(self.fast_s <= self.mid_s <= self.slow_s, name,
                f"windows must satisfy fast_s <= mid_s <= slow_s, got {self.fast_s}, {self.mid_s}, {self.slow_s}")
         _check(math.isfinite(self.move_threshold) and self.move_threshold > 0, name,
@@ -92,8 +113,8 @@ class AdaptiveConfig:
                f"smooth_s must be >= 0 seconds, got {self.smooth_s!r}")
         _check(self.direction in ("forward", "backward"), name,
                f"direction must be 'forward' or 'backward', got {self.direction!r}")
-        _check(self.normalization in ("scale", "affine"), name,
-               f"normalization must be 'scale' or 'affine', got {self.normalization!r}")
+        _check(self.normalization in ("group", "scale", "affine"), name,
+               f"normalization must be 'group', 'scale' or 'affine', got {self.normalization!r}")
         _check(math.isfinite(self.clip) and self.clip > 0, name, f"clip must be > 0, got {self.clip!r}")
 
 
@@ -104,6 +125,7 @@ class FixedConfig:
     threshold: θ in the input's units. lookahead: window of lookahead + 1 states (ECoT: 4 states).
     l1_cap: the translation L1 norm is capped at l1_cap * θ. angle_divisor: angle deltas are divided by this.
     gripper_threshold: threshold of the gripper change; None = θ, as ECoT does.
+    repeat_last: the last step repeats the label of the step before it, as ECoT does.
     """
 
     threshold: float = 0.03
@@ -111,6 +133,7 @@ class FixedConfig:
     l1_cap: float = 3.0
     angle_divisor: float = 10.0
     gripper_threshold: float | None = None
+    repeat_last: bool = True
 
     def __post_init__(self) -> None:
         name = type(self).__name__

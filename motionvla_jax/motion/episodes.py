@@ -57,8 +57,17 @@ def check_episode_ends(ends, total: int, source: str) -> np.ndarray:
     return arr
 
 
-def load_episode_file(path: str | Path) -> EpisodeFile:
-    """Read and validate an episode `.npz`; one episode when `episode_ends` is absent."""
+SIGNALS = ("actions", "states")
+
+
+def load_episode_file(path: str | Path, signal: str = "actions") -> EpisodeFile:
+    """Read and validate an episode `.npz`; one episode when `episode_ends` is absent.
+
+    signal "states": the file also holds the realized end-effector path, `eef_pos [N, 3]` (metres, base frame)
+    and optionally `eef_euler [N, 3]` (radians); the returned `actions` are then the labeler's state signal
+    (`labeler.state_signal`: the path's steps, rotation from eef_euler or else from the actions, the actions'
+    gripper command).
+    """
     path = Path(path)
     source = str(path)
     if not path.is_file():
@@ -80,6 +89,8 @@ def load_episode_file(path: str | Path) -> EpisodeFile:
             np.array([len(actions)], dtype=np.int64)
         fps = check_fps(data["fps"], source) if "fps" in data else None
         instructions = tuple(str(s) for s in data["instructions"]) if "instructions" in data else None
+        fields = {name: data[name] for name in ("eef_pos", "eef_euler") if name in data}
+        found = sorted(data.files)
         if instructions is not None and len(instructions) != len(ends):
             raise MotionInputError(f"{where(source, field='instructions')}: {len(instructions)} instructions for "
                                    f"{len(ends)} episodes")
@@ -91,7 +102,34 @@ def load_episode_file(path: str | Path) -> EpisodeFile:
         i = int(np.searchsorted(ends, row, side="right"))
         start = 0 if i == 0 else int(ends[i - 1])
         check_finite(actions[None, start:ends[i]], np.array([ends[i] - start]), source, first_episode=i)
+    if signal == "states":
+        actions = _state_signal(fields, actions, ends, source, found)
+    elif signal != "actions":
+        raise MotionInputError(f"{source}: signal must be one of {SIGNALS}, got {signal!r}")
     return EpisodeFile(source, actions, ends, fps, instructions)
+
+
+def _state_signal(fields: dict, actions: np.ndarray, ends: np.ndarray, source: str, found: list) -> np.ndarray:
+    """The labeler's state signal of every episode of the file, from eef_pos (and eef_euler where present)."""
+    from motionvla_jax.motion.labeler import state_signal
+
+    if "eef_pos" not in fields:
+        raise MotionInputError(f"{source}: --signal states needs a field 'eef_pos' [N, 3] (found {found})")
+    arrays = {}
+    for name in ("eef_pos", "eef_euler"):
+        if name not in fields:
+            continue
+        arr = fields[name]
+        if arr.shape != (len(actions), 3) or not np.issubdtype(arr.dtype, np.number):
+            raise MotionInputError(f"{where(source, field=name)}: expected a numeric [{len(actions)}, 3] array like "
+                                   f"'actions', got shape {arr.shape} dtype {arr.dtype}")
+        arrays[name] = arr.astype(np.float64)
+    out = np.empty_like(actions)
+    starts = np.concatenate([[0], ends[:-1]])
+    for i, (s, e) in enumerate(zip(starts, ends)):
+        euler = arrays["eef_euler"][s:e] if "eef_euler" in arrays else None
+        out[s:e] = state_signal(arrays["eef_pos"][s:e], actions[s:e], euler, source=source, episode=i)
+    return out
 
 
 def load_stats(path: str | Path, key: str | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -38,4 +38,13 @@ def fixed_codes(actions: np.ndarray, lengths: np.ndarray, config: FixedConfig) -
     g_theta = config.effective_gripper_threshold
     codes[..., 5] = (change > g_theta).astype(np.int8) - (change < -g_theta).astype(np.int8)
     codes[~valid] = 0
+    if config.repeat_last:
+        repeat_last_code(codes, lengths)
     return codes
+
+
+def repeat_last_code(codes: np.ndarray, lengths: np.ndarray) -> None:
+    """In place: the last real step of each episode of codes [B, T, 6] takes the code of the step before it."""
+    rows = np.flatnonzero(lengths >= 2)
+    last = lengths[rows].astype(np.int64) - 1
+    codes[rows, last] = codes[rows, last - 1]

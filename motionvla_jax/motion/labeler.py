@@ -12,6 +12,7 @@ from motionvla_jax.motion.config import AdaptiveConfig, FixedConfig
 from motionvla_jax.motion.errors import MotionInputError, where
 from motionvla_jax.motion.fixed import fixed_codes
 from motionvla_jax.motion.normalize import check_stats
+from motionvla_jax.motion.rotation import rotation_steps
 
 Method = Literal["adaptive", "fixed"]
 ACTION_DIMS = 7
@@ -125,3 +126,36 @@ def from_states(states, *, source: str | None = None, episode: int | None = None
     out[:-1, 3:6] = (out[:-1, 3:6] + np.pi) % (2 * np.pi) - np.pi
     out[:, 6] = arr[:, 6]
     return out.astype(np.float32)
+
+
+def state_signal(eef_pos, actions, eef_euler=None, *, source: str | None = None,
+                 episode: int | None = None) -> np.ndarray:
+    """The labeler's input for an episode recorded with its end-effector path: action-like float32 [T, 7].
+
+    eef_pos [T, 3] (base frame) gives the translation as the realized steps pos[t+1] - pos[t]; eef_euler [T, 3]
+    (extrinsic xyz, radians), when given, the rotation as the base-frame rotation vector of each step
+    (`rotation.rotation_steps`: unlike euler differences it stays the base-frame roll/pitch/yaw rate at any pose);
+    without it the rotation columns are the actions' own (rotation words then come from the commands). The
+    gripper is the actions' command column. The last row has no realized step (zero); the labelers'
+    `continue_last` gives the last step the code of the step before it.
+    """
+    acts = np.asarray(actions)
+    pos = np.asarray(eef_pos)
+    if acts.ndim != 2 or acts.shape[-1] != ACTION_DIMS:
+        raise MotionInputError(f"{where(source, episode, field='actions')}: expected shape [T, 7], got {acts.shape}")
+    for name, arr in (("eef_pos", pos), ("eef_euler", eef_euler)):
+        if arr is not None and np.shape(arr) != (len(acts), 3):
+            raise MotionInputError(f"{where(source, episode, field=name)}: expected shape [{len(acts)}, 3] like "
+                                   f"'actions', got {np.shape(arr)}")
+    states = np.concatenate([pos, np.zeros_like(pos), acts[:, 6:7]], axis=1)
+    out = from_states(states, source=source, episode=episode)  # checks the path and differences the position
+    if eef_euler is None:
+        out[:, 3:6] = acts[:, 3:6]
+    else:
+        euler = np.asarray(eef_euler, dtype=np.float64)
+        bad = np.argwhere(~np.isfinite(euler))
+        if bad.size:
+            t, d = (int(v) for v in bad[0])
+            raise MotionInputError(f"{where(source, episode, t, 'eef_euler')}: dimension {d} is not finite")
+        out[:-1, 3:6] = rotation_steps(euler)
+    return out

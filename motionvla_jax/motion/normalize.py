@@ -5,6 +5,11 @@ The paper applies the Action Tokenizer's normalization first. Its literal form (
 asymmetric a step of zero motion becomes a nonzero "motion" and small moves can flip sign. The default "scale"
 mode keeps the same slope, 2 / (q99 - q01), but leaves zero at zero, so only the *size* of a step is rescaled.
 Dimensions with q99 == q01 carry no information and become 0 (as OpenVLA does for min == max).
+
+"group" (the default) uses one slope for x, y, z (2 / the widest of their spans) and one for roll, pitch, yaw.
+Per-dimension slopes stretch an axis that only carries noise (a rotation the dataset rarely makes, a height that
+hardly changes) to the full range, where its noise reads as motion and skews which axes are named; one slope
+per group keeps the path's geometry, so "one third of the largest axis" means what it means in metres.
 """
 
 from __future__ import annotations
@@ -49,15 +54,17 @@ def pose_scale(q01: np.ndarray, q99: np.ndarray, mode: NormalizationMode = "scal
     """(slope, offset) [6] of the normalization u = x * slope - offset, computed in float64, cast to `dtype`."""
     lo = np.asarray(q01, dtype=np.float64)[:POSE_DIMS]
     span = np.asarray(q99, dtype=np.float64)[:POSE_DIMS] - lo
+    if mode == "group":  # one span for x, y, z and one for roll, pitch, yaw: the widest of the group
+        span = np.repeat([span[:3].max(), span[3:].max()], 3)
     live = span > 0
     slope = np.where(live, 2.0 / np.where(live, span, 1.0), 0.0)
     if mode == "affine":
         # Literal map: 2 (x - q01) / span - 1 = x * slope - (2 q01 / span + 1).
         offset = np.where(live, 2.0 * lo / np.where(live, span, 1.0) + 1.0, 0.0)
-    elif mode == "scale":
+    elif mode in ("scale", "group"):
         offset = np.zeros(POSE_DIMS)
     else:
-        raise ValueError(f"normalization mode must be 'scale' or 'affine', got {mode!r}")
+        raise ValueError(f"normalization mode must be 'group', 'scale' or 'affine', got {mode!r}")
     return slope.astype(dtype), offset.astype(dtype)
 
 

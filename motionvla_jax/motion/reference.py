@@ -48,10 +48,14 @@ def adaptive_reference(actions: np.ndarray, fps: float, q01, q99, config: Adapti
         scale = plan.span(w) / f32(len(_window(t, w, steps, direction)))
         return [v * scale for v in window_sum(u, t, w)]
 
+    def moved(s: int, g: int, floor2) -> bool:
+        """Group g moved faster than the floor at step s or at one of the `gap` steps before it."""
+        return any(speed2[j][g] > floor2[g] for j in range(max(0, s - plan.gap), s + 1))
+
     def fired(t: int, w: int, gate2, floor2) -> list[bool]:
         n2 = _group_sq(disp(t, w))
         idx = _window(t, w, steps, direction)
-        return [bool(n2[g] > gate2[g]) and (floor2 is None or all(speed2[s][g] > floor2[g] for s in idx))
+        return [bool(n2[g] > gate2[g]) and (floor2 is None or all(moved(s, g, floor2) for s in idx))
                 for g in range(4)]
 
     fast = [fired(t, w_fast, plan.gate2_fast, None) for t in range(steps)]
@@ -98,7 +102,8 @@ def adaptive_reference(actions: np.ndarray, fps: float, q01, q99, config: Adapti
         codes[s, 4] = sign[5]
         g_now = float(actions[s, 6])
         if direction == "forward":
-            change = float(actions[min(s + plan.w_grip, steps - 1), 6]) - g_now
+            ahead, behind = min(s + plan.w_grip, steps - 1), max(s - plan.w_grip_behind, 0)
+            change = float(actions[ahead, 6]) - float(actions[behind, 6])
         else:
             change = g_now - float(actions[max(s - plan.w_grip, 0), 6])
         codes[s, 5] = _sign(change) if abs(change) > cfg.gripper_threshold else 0
@@ -113,6 +118,12 @@ def adaptive_reference(actions: np.ndarray, fps: float, q01, q99, config: Adapti
             for value in (-1, 0, 1):
                 if 2 * votes.count(value) > len(votes):
                     codes[s, k] = value
+    if plan.delay:
+        voted = codes[:, :5].copy()
+        for s in range(steps):
+            codes[s, :5] = voted[s - plan.delay] if s >= plan.delay else 0
+    if cfg.continue_last and steps >= 2:
+        codes[steps - 1] = codes[steps - 2]
     return codes
 
 
@@ -140,4 +151,6 @@ def fixed_reference(actions: np.ndarray, config: FixedConfig) -> np.ndarray:
         change = float(actions[min(t + look, steps - 1), 6]) - float(actions[t, 6])
         g_theta = config.effective_gripper_threshold
         codes[t, 5] = 1 if change > g_theta else (-1 if change < -g_theta else 0)
+    if config.repeat_last and steps >= 2:
+        codes[steps - 1] = codes[steps - 2]
     return codes

@@ -16,12 +16,20 @@ from typing import Literal
 
 import numpy as np
 
+from motionvla_jax.motion.config import AdaptiveConfig
 from motionvla_jax.motion.errors import MotionInputError
 
 Speeds = Literal["fast", "slow", "mixed"]
 KINDS = ("straight", "diagonal", "rotation", "gripper", "pause")
 # Rotation rates are ANGLE_RATIO times translation rates (radians vs metres, the ratio ECoT's divisor assumes).
 ANGLE_RATIO = 10.0
+# The labeler's settings chosen on this generator (seed 0) before the physical benchmark existed. Its truth is each
+# step's own command, with no controller lag and a gripper word on the 0.45 s before a switch, so the defaults
+# chosen on real physics (AdaptiveConfig()) do not fit it; the synthetic benchmark reports both.
+SYNTHETIC_TUNED = AdaptiveConfig(
+    fast_s=0.25, mid_s=0.27, slow_s=0.9, tau_s=0.7, gripper_s=0.45, gripper_behind_s=0.0, move_threshold=0.15,
+    angle_threshold=0.16, axis_thresholds=(0.04, 0.04, 0.04, 0.01, 0.01, 0.01), beta=0.03, axis_share=0.33,
+    smooth_s=0.35, normalization="scale", gap_s=0.0, delay_s=0.0)
 SLOW_FACTOR = 0.25
 
 

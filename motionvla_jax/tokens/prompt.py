@@ -13,8 +13,12 @@ Loss masks (``mask[t]`` True when ``ids[t]`` is a target):
 * ``finetune``: motion text, action tokens and both turns' ``<|im_end|>``;
 * ``action_only`` (the paper's "w/o motion" baseline): action tokens and their ``<|im_end|>``.
 
-The paper's figures also colour the system and user turns' ``<|im_end|>`` as targets; ``PromptConfig.
-train_context_end_tokens=True`` includes them. The ``\\n`` after each ``<|im_end|>`` is never a target.
+The paper's prompt figure also colours the system and user turns' ``<|im_end|>`` as targets;
+``PromptConfig.train_context_end_tokens=True`` includes them. It is off by default, a documented departure: at
+inference those two tokens are part of the given prompt (``for_inference``) and never generated, and they follow a
+fixed template, so the model learns nothing from them it uses; yet with a mean over targets they are 2 of only
+about 5-10 targets of a stage-1 sample (motion text + its ``<|im_end|>``), which would take 20-40% of the loss's
+weight away from the motion words. The ``\\n`` after each ``<|im_end|>`` is never a target.
 Ids are concatenated per segment: text pieces are tokenized between the special tokens exactly where the tokenizer
 itself would split a rendered string, and special/action ids are inserted directly.
 """

@@ -1,0 +1,133 @@
+"""The labeler's mechanisms for real trajectories (state input, command gaps, controller lag, the gripper span,
+the last step) and a smoke run of the physical benchmark's annotator and scoring code."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from motionvla_jax.motion import (AdaptiveConfig, FixedConfig, MotionInputError, codes_to_texts, label,
+                                  state_signal)
+
+ROOT = Path(__file__).resolve().parents[1]
+FPS = 20.0
+Q01, Q99 = np.full(7, -1.0), np.full(7, 1.0)
+BARE = dict(smooth_s=0.0, gripper_s=0.1, gripper_behind_s=0.0, gap_s=0.0, delay_s=0.0)
+
+
+def pulses(steps=60, on=1, off=3, start=10, stop=40):
+    actions = np.zeros((steps, 7))
+    actions[:, 6] = 1.0
+    for t in range(start, stop, on + off):
+        actions[t:t + on, 0] = 1.0
+    return actions
+
+
+def test_gap_s_makes_a_key_pulse_train_one_motion():
+    actions = pulses()
+    plain = codes_to_texts(label(actions, FPS, Q01, Q99, config=AdaptiveConfig(**BARE, fast_s=0.4, mid_s=0.4,
+                                                                               slow_s=0.8, move_threshold=0.1)))
+    held = codes_to_texts(label(actions, FPS, Q01, Q99, config=AdaptiveConfig(**dict(BARE, gap_s=0.15), fast_s=0.4,
+                                                                              mid_s=0.4, slow_s=0.8,
+                                                                              move_threshold=0.1)))
+    assert "stop" in plain[12:36]  # the every-step tests see the gaps
+    assert held[12:36] == ["move forward"] * 24
+
+
+def test_delay_s_shifts_pose_words_but_not_the_gripper():
+    actions = np.zeros((40, 7))
+    actions[:, 6] = 1.0
+    actions[10:20, 2] = 0.8
+    actions[25:, 6] = 0.0
+    base = label(actions, FPS, Q01, Q99, config=AdaptiveConfig(**BARE))
+    late = label(actions, FPS, Q01, Q99, config=AdaptiveConfig(**dict(BARE, delay_s=0.15)))
+    np.testing.assert_array_equal(late[3:, :5], base[:-3, :5])
+    assert not late[:3, :5].any()
+    np.testing.assert_array_equal(late[:, 5], base[:, 5])
+
+
+def test_gripper_word_spans_the_guides_steps_around_the_change():
+    actions = np.zeros((30, 7))
+    actions[:12, 6] = 1.0  # the command takes its new value at c = 12
+    for fps, want in ((20.0, list(range(10, 16))), (10.0, [11, 12, 13])):
+        codes = label(actions, fps, Q01, Q99)  # the defaults: 0.1 s ahead, 0.2 s behind
+        assert np.flatnonzero(codes[:, 5]).tolist() == want and (codes[want, 5] == -1).all()
+
+
+@pytest.mark.parametrize("method", ["adaptive", "fixed"])
+def test_last_step_continues_the_final_motion(method):
+    states = np.zeros((20, 7))
+    states[:, 0] = np.arange(20) * 0.05  # moving forward to the very last state
+    states[:, 6] = 1.0
+    config = FixedConfig() if method == "fixed" else AdaptiveConfig()
+    signal = state_signal(states[:, :3], states)
+    assert signal[-1, 0] == 0  # no realized step after the last state ...
+    assert codes_to_texts(label(signal, FPS, Q01 * 0.05, Q99 * 0.05, method=method, config=config))[-1] == \
+        "move forward"  # ... yet the last step continues the motion
+    off = FixedConfig(repeat_last=False) if method == "fixed" else AdaptiveConfig(continue_last=False, smooth_s=0,
+                                                                                  delay_s=0, gap_s=0)
+    assert codes_to_texts(label(signal, FPS, Q01 * 0.05, Q99 * 0.05, method=method, config=off))[-1] == "stop"
+
+
+def test_state_signal_uses_the_path_and_the_actions_rotation_without_euler():
+    pos = np.cumsum(np.full((5, 3), 0.01), axis=0)
+    actions = np.zeros((5, 7))
+    actions[:, 5] = 0.3
+    actions[:, 6] = [1, 1, 0, 0, 0]
+    out = state_signal(pos, actions)
+    np.testing.assert_allclose(out[:4, :3], 0.01, atol=1e-7)
+    np.testing.assert_allclose(out[:, 5], 0.3, atol=1e-7)
+    np.testing.assert_array_equal(out[:, 6], actions[:, 6])
+    euler = np.zeros((5, 3))
+    euler[:, 2] = np.linspace(3.0, 3.4, 5)  # yaw crosses +pi: differenced on the circle
+    wrapped = (euler[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    euler[:, 2] = wrapped
+    np.testing.assert_allclose(state_signal(pos, actions, euler)[:4, 5], 0.1, atol=1e-5)
+    with pytest.raises(MotionInputError, match="episode 3, field 'eef_pos'"):
+        state_signal(pos[:4], actions, episode=3)
+
+
+def test_cli_labels_the_realized_path_with_signal_states(tmp_path, capsys):
+    from motionvla_jax.cli import main
+
+    pos = np.zeros((40, 3))
+    pos[10:, 1] = np.minimum(np.arange(30) * 0.01, 0.15)  # moves left for 15 steps, then rests
+    actions = np.zeros((40, 7))
+    actions[:, 6] = 1.0
+    actions[:, 0] = 0.5  # the command says "forward": the path decides
+    path = tmp_path / "ep.npz"
+    np.savez(path, actions=actions, eef_pos=pos, fps=20.0)
+    out = tmp_path / "labels.jsonl"
+    assert main(["motion", "label", str(path), "--signal", "states", "--out", str(out)]) == 0
+    lines = out.read_text().splitlines()
+    assert len(lines) == 40 and '"move left"' in lines[15] and '"stop"' in lines[35]
+    np.savez(path, actions=actions, fps=20.0)
+    assert main(["motion", "label", str(path), "--signal", "states", "--out", str(out)]) == 2
+    assert "needs a field 'eef_pos'" in capsys.readouterr().err
+
+
+def test_physical_benchmark_annotator_and_scores_smoke():
+    sys.path.insert(0, str(ROOT / "benchmarks" / "motion_physical"))
+    try:
+        import annotate
+        import bench
+    finally:
+        sys.path.pop(0)
+    n = 60
+    pos = np.zeros((n, 3))
+    pos[10:30, 0] = np.arange(20) * 0.01  # 20 cm/s forward for 1 s, with a little y
+    pos[10:30, 1] = np.arange(20) * 0.001
+    pos[30:, :2] = pos[29, :2]
+    quat = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
+    grip = np.ones(n)
+    grip[45:] = 0.0
+    truth = annotate.annotate(pos, quat, grip, FPS)
+    texts = codes_to_texts(truth)
+    assert texts[15] == "move forward" and texts[5] == "stop" and texts[38] == "stop"
+    assert texts[43:49] == ["close gripper"] * 6 and texts[42] == texts[49] == "stop"
+    acc = bench.rates(bench.scores([truth], [truth], FPS))
+    assert acc["exact"] == 1.0 and acc["overseg"] == 1.0
+    shifted = np.roll(truth, 1, axis=0)
+    loose = bench.rates(bench.scores([shifted], [truth], FPS))
+    assert loose["exact"] < 1.0 and loose["tol"] == 1.0
