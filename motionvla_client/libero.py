@@ -3,7 +3,8 @@
 The protocol, all of it in ``LiberoConfig`` and ``run_episode``:
 - 4 suites (Spatial, Object, Goal, Long = ``libero_10``; ``libero_90`` on request), every task of a suite, 50 trials
   per task, trial ``k`` starting from LIBERO's fixed initial state ``k`` (``env.reset()`` then ``set_init_state``);
-- one environment per task at 256 x 256, ``env.seed(0)``; the policy seed (7) is the server's business (greedy);
+- one environment per task at 256 x 256, ``env.seed(0)``; seed 7 seeds an in-process policy (a server has its own
+  ``--seed``); decoding is greedy, so it matters only with a temperature;
 - 10 wait steps with the dummy action ``[0, 0, 0, 0, 0, 0, -1]`` (gripper open) so the objects settle, then up to
   the suite's max steps (220 / 280 / 300 / 520 / 400) of policy actions; success = the env's ``done``;
 - the agent-view frame rotated 180° and JPEG round-tripped; the policy resizes it to its trained size and applies
@@ -275,7 +276,7 @@ def evaluate(policy_for_suite: Callable[[str], PolicyLike], config: LiberoConfig
             "deviations": config.deviations(), "policy": metadata_seen, "versions": simulator_versions(),
             "instructions": {s: {name: text for _, name, text in plan[s]} for s in config.suites},
         })
-        R.write_outputs(out, summary, render_markdown(summary))
+        R.write_outputs(out, summary, render_markdown(summary), plot=True)
         return summary
 
     try:

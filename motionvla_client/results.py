@@ -180,10 +180,19 @@ def package_versions(names: Sequence[str]) -> dict:
     return out
 
 
-def write_outputs(out: Path, summary: Mapping, markdown: str) -> None:
-    """``results.json`` and ``results.md`` of a run (both atomic)."""
+def write_outputs(out: Path, summary: Mapping, markdown: str, *, plot: bool = False) -> None:
+    """``results.json`` and ``results.md`` of a run (both atomic); with ``plot``, ``results.png`` too."""
     write_json(str(out / "results.json"), summary)
     write_text(out / "results.md", markdown)
+    if plot and summary["columns"]:
+        try:
+            import matplotlib  # noqa: F401
+        except ImportError:  # absent from a simulator's own environment
+            print(f"{out}: matplotlib is not installed, no results.png")
+            return
+        from motionvla_client.plots import plot_run
+
+        plot_run(summary, str(out / "results.png"), summary.get("instructions"))
 
 
 def write_json(path: str, obj: Mapping) -> None:

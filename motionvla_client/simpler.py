@@ -203,7 +203,7 @@ def evaluate(policy: PolicyLike, config: SimplerConfig, out_dir: str, *, label: 
                               extra={"label": label, "complete": complete, "protocol": config.to_json(),
                                      "deviations": config.deviations(), "policy": dict(policy.metadata),
                                      "control_hz": CONTROL_HZ, "versions": simulator_versions()})
-        R.write_outputs(out, summary, render_markdown(summary))
+        R.write_outputs(out, summary, render_markdown(summary), plot=True)
         return summary
 
     try:

@@ -288,11 +288,21 @@ def test_eval_table_command(tmp_path, capsys):
             recs, libero.PAPER_SUITES, order, benchmark="libero", extra={"label": name}))
     out = tmp_path / "table.md"
     assert main(["eval", "table", str(tmp_path / "with.json"), str(tmp_path / "without.json"),
-                 "--baseline", "1", "--out", str(out)]) == 0
+                 "--baseline", "1", "--out", str(out), "--plot", str(tmp_path / "table.png")]) == 0
     rows = out.read_text().splitlines()
     assert rows[2].startswith("| with | 75.0 [") and rows[2].endswith("| 87.5 | +25.0 |")
     assert rows[3].startswith("| without | 25.0 [") and rows[3].endswith("| 62.5 | – |")
-    assert capsys.readouterr().out.strip() == out.read_text().strip()
+    assert capsys.readouterr().out.strip() == out.read_text().strip() + f"\nplot: {tmp_path / 'table.png'}"
+    from PIL import Image
+
+    with Image.open(tmp_path / "table.png") as png:
+        assert png.size[0] > 300 and png.size[1] > 200
+    from motionvla_client.plots import plot_run
+
+    summary = results.read_results(str(tmp_path / "with.json"))
+    plot_run(summary, str(tmp_path / "run.png"))
+    with Image.open(tmp_path / "run.png") as png:
+        assert png.size[1] > 150
     (tmp_path / "simpler.json").write_text(json.dumps({"benchmark": "simpler", "columns": {}}))
     assert main(["eval", "table", str(tmp_path / "with.json"), str(tmp_path / "simpler.json")]) == 2
     assert "different benchmarks" in capsys.readouterr().err

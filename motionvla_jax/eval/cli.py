@@ -53,6 +53,7 @@ def register(subparsers) -> None:
     tab.add_argument("--baseline", type=int, default=None, metavar="I",
                      help="row index the Δ Avg. column compares with (e.g. the w/o motion run)")
     tab.add_argument("--out", default=None, metavar="FILE.md", help="also write the table here")
+    tab.add_argument("--plot", default=None, metavar="FILE.png", help="grouped bars with 95%% intervals")
     tab.set_defaults(func=_run_table)
 
 
@@ -192,6 +193,11 @@ def _run_table(args) -> int:
         from motionvla_jax.atomic import write_text
 
         write_text(args.out, text + "\n")
+    if args.plot:
+        from motionvla_client.plots import plot_table
+
+        plot_table(list(zip(labels, runs)), columns, args.plot)
+        print(f"plot: {args.plot}")
     return 0
 
 
