@@ -152,6 +152,7 @@ def test_libero_task_through_the_real_server(tmp_path, monkeypatch):
     episodes = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert len(episodes) == 1 and episodes[0]["steps"] == len(steps)
     assert episodes[0]["motions"] == [s[3].motion for s in steps]
+    assert (out / "results.png").stat().st_size > 0
     md = (out / "results.md").read_text()
     assert "| Model | LIBERO-Spatial | LIBERO-Object | LIBERO-Goal | LIBERO-Long | Average |" in md
     assert "Not the full protocol" in md
