@@ -105,6 +105,10 @@ def test_cli_labels_the_realized_path_with_signal_states(tmp_path, capsys):
     np.savez(path, actions=actions, fps=20.0)
     assert main(["motion", "label", str(path), "--signal", "states", "--out", str(out)]) == 2
     assert "needs a field 'eef_pos'" in capsys.readouterr().err
+    pos[3, 1] = np.nan
+    np.savez(path, actions=actions, eef_pos=pos, fps=20.0, episode_ends=np.array([2, 40]))
+    assert main(["motion", "label", str(path), "--signal", "states", "--out", str(out)]) == 2
+    assert "episode 1, step 1" in capsys.readouterr().err
 
 
 def test_physical_benchmark_annotator_and_scores_smoke():
