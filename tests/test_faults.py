@@ -125,6 +125,14 @@ def test_plot_out_dir_and_bytes_instructions(tmp_path, capsys):
     from motionvla_jax.motion.episodes import load_episode_file
 
     assert not any(s.startswith("b'") for s in load_episode_file(tmp_path / "bytes.npz").instructions)
+    from motionvla_jax.motion import plot
+
+    # A label's look is a function of the label alone (the same in every episode); words map to distinct looks.
+    looks = {text: plot.label_style(text) for text in ("move up", "move down", "move up, tilt up",
+                                                         "move up, rotate clockwise", "close gripper", "stop")}
+    assert len(set(looks.values())) == len(looks) and plot.label_style("move up") == looks["move up"]
+    assert plot._plural(1, "segment") == "1 segment" and plot._plural(3, "segment") == "3 segments"
+    assert "look ahead" in plot.LOOK_AHEAD_NOTE
 
 
 # --- one clear line instead of a traceback -------------------------------------------------------------------
@@ -333,6 +341,7 @@ def test_workers_started_without_a_main_guard_are_refused(tfrecord_dir, tmp_path
     result = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=240, cwd=ROOT)
     assert result.returncode != 0
     assert "MainGuardError" in result.stderr and "__main__" in result.stderr and "line 5" in result.stderr
+    assert "Worker process" not in result.stderr  # refused before any worker was started
 
 
 def test_the_launcher_stops_the_others_when_one_fails():

@@ -6,7 +6,11 @@ Shape of the pipeline (all ``MapDataset`` stages are random access, so the itera
     mix(datasets, weights x sizes)                                   OpenVLA's size-balanced mixture
     .random_map(SampleLoader)                                        per-record RNG from (seed, position)
     [process_index::process_count]                                   this host's shard
-    .to_iter_dataset() -> FoldSkips -> .batch(B) -> mp_prefetch(W) -> ToBatch
+    .to_iter_dataset() -> mp_prefetch(W) -> FoldSkips -> .batch(B) -> ToBatch
+
+Workers compute records, not batches, and grain interleaves them back in order, so the batches are the same for
+any ``num_workers``; an iterator state saved with one worker count restores into another (``set_state``
+converts it), and a script that would start workers from unguarded top-level code is refused.
 
 ``build_pipeline`` first indexes every dataset once (index.py: bad episodes skipped and counted, images never
 decoded) and takes the q01/q99 of the labeler's input signal on the way. ``SampleLoader`` (records.py) does the
@@ -39,6 +43,20 @@ from motionvla_jax.tokens import load_qwen_tokenizer
 __all__ = ["PipelineConfig", "Pipeline", "PipelineIterator", "build_pipeline", "record_seed"]
 
 logger = logging.getLogger(__name__)
+
+
+class RunOfBadRecordsError(ValueError):
+    """So many records in a row were skipped that the configuration, not the data, is the likely cause."""
+
+    def __init__(self, total: int, counts: np.ndarray, last: Skipped):
+        reasons = {skips.REASONS[r] for r in np.flatnonzero(counts.sum(axis=0))}
+        if reasons == {"prompt_too_long"}:
+            message = (f"{total} records in a row had a prompt longer than seq_len: {last.detail}; "
+                       "raise seq_len (--seq-len)")
+        else:
+            message = (f"{total} records in a row were bad data ({', '.join(sorted(reasons))}; last: "
+                       f"{last.detail or last.reason}); is a whole dataset broken?")
+        super().__init__(message)
 
 
 class FoldSkipsIterDataset(grain.IterDataset):
@@ -74,8 +92,7 @@ class _FoldSkipsIterator(grain.DatasetIterator):
                 return {**element, "skips": counts}
             counts[element.dataset_index, skips.REASON_INDEX[element.reason]] += 1
             if counts.sum() >= self.max_consecutive:
-                raise ValueError(f"{counts.sum()} records in a row were bad data (last: dataset index "
-                                 f"{element.dataset_index}, {element.reason}); is a whole dataset broken?")
+                raise RunOfBadRecordsError(int(counts.sum()), counts, element)
 
     # Markers carry no state: the parent's position is the whole state, so restores are exact.
     def get_state(self):
@@ -89,27 +106,36 @@ class ToBatchIterDataset(grain.IterDataset):
     """Batched record dicts -> ``Batch``; the skip counts go into the iterator's ``SkipCounter`` (and the logs)."""
 
     def __init__(self, parent: grain.IterDataset, datasets: Sequence[str], initial_skips: Mapping[str, int],
-                 log_every_s: float):
+                 log_every_s: float, num_workers: int = 0, settings: Mapping[str, Any] | None = None):
         super().__init__(parent)
         self.datasets = tuple(datasets)
         self.initial_skips = dict(initial_skips)
         self.log_every_s = log_every_s
+        self.num_workers = num_workers
+        self.settings = dict(settings or {})
 
     def __iter__(self) -> PipelineIterator:
         counter = skips.SkipCounter(self.datasets, log_every_s=self.log_every_s)
         counter.load_state(self.initial_skips)
-        return PipelineIterator(self._parent.__iter__(), counter)
+        return PipelineIterator(self._parent.__iter__(), counter, self.num_workers, self.settings)
 
 
 
 class PipelineIterator(grain.DatasetIterator):
     """Yields ``Batch``es; ``get_state``/``set_state`` cover the data position and the skip counts."""
 
-    def __init__(self, parent: grain.DatasetIterator, skip_counter: skips.SkipCounter):
+    def __init__(self, parent: grain.DatasetIterator, skip_counter: skips.SkipCounter, num_workers: int = 0,
+                 settings: Mapping[str, Any] | None = None):
         super().__init__(parent)
         self.skips = skip_counter
+        self.num_workers = num_workers
+        self.settings = dict(settings or {})
+        self._guard_checked = False
 
     def __next__(self) -> Batch:
+        if self.num_workers > 0 and not self._guard_checked:  # the first next() starts the worker processes
+            check_main_guard()
+            self._guard_checked = True
         try:
             element = next(self._parent)
         except StopIteration:
@@ -122,15 +148,170 @@ class PipelineIterator(grain.DatasetIterator):
                      dataset_index=element["dataset_index"])
 
     def get_state(self) -> dict[str, Any]:
-        return {"data": self._parent.get_state(), "skips": self.skips.to_state()}
+        data = self._parent.get_state()
+        try:
+            position = records_consumed(data)
+        except IteratorStateError:  # at the end of the data with workers: restorable only as it is
+            position = None
+        return {"data": data, "skips": self.skips.to_state(), "num_workers": self.num_workers,
+                "position": position, "settings": self.settings}
 
     def set_state(self, state: Mapping[str, Any]) -> None:
-        self._parent.set_state(state["data"])
+        """Restores a saved position; a state saved with another worker count is converted (the record order
+        does not depend on it), and a state that is not this pipeline's is refused with what differs."""
+        if not isinstance(state, Mapping) or "data" not in state or "skips" not in state:
+            raise IteratorStateError(f"not a data pipeline iterator state (keys: "
+                                     f"{sorted(state) if isinstance(state, Mapping) else type(state).__name__})")
+        saved_settings = state.get("settings")
+        if saved_settings is not None:
+            differ = [f"{key}: saved {saved_settings.get(key)!r}, now {value!r}" for key, value in self.settings.items()
+                      if _jsonish(saved_settings.get(key)) != _jsonish(value)]
+            if differ:
+                raise IteratorStateError("the saved iterator state is from a pipeline with another record order ("
+                                         + "; ".join(differ) + "); resuming would silently change the data")
+        data = state["data"]
+        saved_workers = state.get("num_workers")
+        if saved_workers is None:  # written before worker counts were recorded: batches were built per worker
+            saved_workers = _workers_of(data)
+            if saved_workers != 0 or self.num_workers != 0:
+                raise IteratorStateError(f"the saved iterator state has no worker count (an older layout, saved "
+                                         f"with {saved_workers} workers) and cannot be restored into "
+                                         f"num_workers={self.num_workers}; restart the data from the beginning")
+        if saved_workers != self.num_workers:
+            position = records_consumed(data)
+            logger.info("data pipeline: converting an iterator state saved with num_workers=%s to num_workers=%d "
+                        "(position %d records)", saved_workers, self.num_workers, position)
+            data = state_at(position, self.num_workers)
+        try:
+            self._parent.set_state(data)
+        except (KeyError, TypeError, IndexError) as err:
+            raise IteratorStateError(f"the saved iterator state does not fit this pipeline (num_workers="
+                                     f"{self.num_workers}, saved with {saved_workers}): {type(err).__name__}: "
+                                     f"{err}") from None
         self.skips.load_state(state["skips"])
 
     def close(self) -> None:
         self.skips.log()
         super().close()
+
+
+class IteratorStateError(ValueError):
+    """A saved iterator state that cannot be restored into this pipeline; the message says what differs."""
+
+
+def order_settings(config: PipelineConfig, process_index: int | None, process_count: int | None) -> dict[str, Any]:
+    """The settings that decide which record sits at each position (saved with the iterator state and compared on
+    restore; worker count, batch size and threads do not change the record stream)."""
+    import jax
+
+    return {"datasets": list(config.datasets), "weights": list(config.weights) if config.weights else None,
+            "balance_by_size": config.balance_by_size, "split": config.split, "seed": config.seed,
+            "shuffle": config.shuffle, "shuffle_block_episodes": config.shuffle_block_episodes,
+            "num_epochs": config.num_epochs,
+            "process_index": jax.process_index() if process_index is None else int(process_index),
+            "process_count": jax.process_count() if process_count is None else int(process_count)}
+
+
+def _jsonish(value):
+    """Tuples and lists compare equal (a state that went through JSON comes back with lists)."""
+    if isinstance(value, (list, tuple)):
+        return [_jsonish(v) for v in value]
+    return value
+
+
+def _workers_of(data: Mapping[str, Any]) -> int | None:
+    """The worker count a grain state was saved with: 0 for a plain reader, the interleave width otherwise."""
+    if isinstance(data, Mapping) and "next_index" in data:
+        return 0
+    if isinstance(data, Mapping) and "iterators_in_use_states" in data:
+        return len(data["iterators_in_use_states"])
+    return None
+
+
+def records_consumed(data: Mapping[str, Any]) -> int:
+    """How many records (good or skipped) of the mixture a saved grain state has consumed, for any worker count.
+
+    0 workers: ``{"next_index": N}``. W workers: grain's interleave over W readers of the positions k, k+W, ...,
+    each with its own ``next_index``; the sum is N.
+    """
+    workers = _workers_of(data)
+    try:
+        if workers == 0:
+            return int(data["next_index"])
+        if workers:
+            if any(data.get("exhausted", [])) or data.get("future_states"):
+                raise IteratorStateError("the saved iterator state is at the end of the data or mid-restart; "
+                                         "restore it with the worker count it was saved with "
+                                         f"(num_workers={workers})")
+            return sum(int(s["next_index"]) for s in data["iterators_in_use_states"])
+    except (KeyError, TypeError) as err:
+        raise IteratorStateError(f"unreadable iterator state ({type(err).__name__}: {err})") from None
+    keys = sorted(data) if isinstance(data, Mapping) else type(data).__name__
+    raise IteratorStateError(f"not a data pipeline iterator state (keys: {keys})")
+
+
+def state_at(position: int, num_workers: int) -> dict[str, Any]:
+    """The grain state of a pipeline with ``num_workers`` workers that has consumed ``position`` records."""
+    if num_workers == 0:
+        return {"next_index": position}
+    return {"next_index_in_cycle": position % num_workers, "next_index_in_datasets": num_workers,
+            "iterators_in_use_indices": list(range(num_workers)),
+            "iterators_in_use_states": [{"next_index": (position - k + num_workers - 1) // num_workers}
+                                        for k in range(num_workers)],
+            "exhausted": [0] * num_workers, "future_states": {}}
+
+
+class MainGuardError(RuntimeError):
+    """Worker processes started from a script's top level without ``if __name__ == "__main__":``."""
+
+
+def check_main_guard() -> None:
+    """Refuses to start worker processes from unguarded top-level code of the main script.
+
+    grain starts workers with ``spawn``, which re-runs the main script in every worker; unguarded code there builds
+    the pipeline again, its workers cannot start (Python forbids it during bootstrap) and the parent waits forever.
+    Checked when the first batch is requested (that starts the workers): in the parent, the top-level line that is
+    running against the script's ``__main__`` blocks, and, as a backstop, in a worker that is bootstrapping.
+    """
+    import multiprocessing
+    import sys
+
+    hint = ("put the code that builds and iterates the pipeline under `if __name__ == \"__main__\":` "
+            "(worker processes re-run the main script), or use num_workers=0")
+    if getattr(multiprocessing.current_process(), "_inheriting", False):
+        raise MainGuardError(f"a worker process is re-running the main script's top level: {hint}")
+    main = sys.modules.get("__main__")
+    main_file = getattr(main, "__file__", None)
+    if not main_file or not main_file.endswith(".py"):
+        return
+    frame = sys._getframe(1)
+    while frame is not None:
+        if frame.f_code.co_name == "<module>" and frame.f_globals.get("__name__") == "__main__":
+            if not _inside_main_block(main_file, frame.f_lineno):
+                raise MainGuardError(f"{main_file}, line {frame.f_lineno}: the pipeline starts worker processes "
+                                     f"from the script's top level: {hint}")
+            return
+        frame = frame.f_back
+
+
+def _inside_main_block(path: str, line: int) -> bool:
+    """Whether ``line`` of the script at ``path`` lies in a module-level ``if __name__ == "__main__":`` block."""
+    import ast
+
+    try:
+        with open(path, encoding="utf-8") as f:
+            tree = ast.parse(f.read())
+    except (OSError, SyntaxError, UnicodeDecodeError):
+        return True  # cannot tell: do not block
+    for node in tree.body:
+        if isinstance(node, ast.If) and isinstance(node.test, ast.Compare) and len(node.test.comparators) == 1:
+            sides = [node.test.left, node.test.comparators[0]]
+            names = {n.id for n in sides if isinstance(n, ast.Name)}
+            values = {n.value for n in sides if isinstance(n, ast.Constant)}
+            if names == {"__name__"} and values == {"__main__"} and isinstance(node.test.ops[0], ast.Eq):
+                if node.body[0].lineno <= line <= (node.end_lineno or line):
+                    return True
+    return False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -270,12 +451,16 @@ def build_pipeline(
     ds = mixed.random_map(loader, seed=record_seed(config.seed, len(plans)))
     ds = sharding.process_shard(ds, process_index, process_count)
     it = ds.to_iter_dataset(grain.ReadOptions(num_threads=config.read_threads, prefetch_buffer_size=config.prefetch))
+    if config.num_workers > 0:
+        # Workers compute records (worker k: positions k, k+W, ...) and grain interleaves them back round-robin,
+        # so the record stream, and with skips folded and batches built here, every batch, is the same for any
+        # worker count. Batching inside the workers would make batch b hold positions b*B*W + k + W*i instead.
+        it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=config.num_workers,
+                                                         per_worker_buffer_size=config.prefetch * config.batch_size))
     it = FoldSkipsIterDataset(it, len(plans))
     it = it.batch(config.batch_size, drop_remainder=True)
-    if config.num_workers > 0:
-        it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=config.num_workers,
-                                                         per_worker_buffer_size=config.prefetch))
-    it = ToBatchIterDataset(it, [p.name for p in plans], counter.to_state(), config.log_every_s)
+    it = ToBatchIterDataset(it, [p.name for p in plans], counter.to_state(), config.log_every_s,
+                            config.num_workers, order_settings(config, process_index, process_count))
     return Pipeline(config=config, plans=plans, probabilities=probabilities, skips=counter, dataset=it,
                     loader=loader, rows=rows)
 

@@ -48,6 +48,7 @@ class Skipped(NamedTuple):
 
     dataset_index: int
     reason: str
+    detail: str = ""  # the error's message (names episode, step, field): said when a whole run of records is bad
 
 
 def motion_signal(episode: StandardEpisode, signal: str = "states") -> np.ndarray:
@@ -167,7 +168,7 @@ class SampleLoader(grain.transforms.RandomMap):
             if self.config.strict:
                 raise
             logger.debug("skipping record: %s", err)
-            return Skipped(dataset_index, skips.reason_of(err))
+            return Skipped(dataset_index, skips.reason_of(err), str(err))
 
     def record(self, dataset_index: int, episode: int, step: int,
                rng: np.random.Generator | None) -> dict[str, np.ndarray]:
@@ -178,7 +179,7 @@ class SampleLoader(grain.transforms.RandomMap):
         prompt = local["prompts"].build(loaded.instruction, config.stage, motion=motion.code_to_text(codes[step]),
                                         action_ids=local["actions"].encode(action))
         if len(prompt) > config.seq_len:
-            raise skips.PromptTooLongError(f"prompt has {len(prompt)} tokens, more than seq_len={config.seq_len}",
+            raise skips.PromptTooLongError(f"the prompt needs {len(prompt)} tokens, seq_len is {config.seq_len}",
                                            dataset=plan.name, episode=episode, step=step, field="tokens")
         tokens = np.full(config.seq_len, QWEN.pad, np.int32)
         mask = np.zeros(config.seq_len, bool)

@@ -13,17 +13,21 @@ def register(subparsers) -> None:
 
     lab = commands.add_parser("label", help="label every step of an episode file, one JSON line per step")
     _add_input(lab)
-    lab.add_argument("--method", choices=("adaptive", "fixed"), default="adaptive")
+    lab.add_argument("--method", choices=("adaptive", "fixed"), default="adaptive",
+                     help="adaptive labeler (default, the paper's) or the ECoT-style fixed-threshold baseline")
     lab.add_argument("--threshold", type=float, default=None,
                      help="the fixed method's threshold in the input's units (default 0.03, ECoT's)")
-    lab.add_argument("--out", required=True, help="output .jsonl")
+    lab.add_argument("--out", required=True, help="output .jsonl, one line per step (written atomically)")
     lab.set_defaults(func=_label)
 
     plot = commands.add_parser("plot", help="plot one episode with adaptive and fixed labels")
     _add_input(plot)
-    plot.add_argument("--episode", type=int, default=0)
+    plot.add_argument("--episode", type=int, default=0,
+                      help="which episode of the file to plot, counted from 0 (default 0)")
     plot.add_argument("--threshold", type=float, default=None, help="the fixed method's threshold")
-    plot.add_argument("--out", required=True, help="output .png")
+    plot.add_argument("--out", required=True,
+                      help="output image: FILE.png (or .pdf/.svg; no suffix gets .png), or an existing directory "
+                           "(or a path ending in /) to write DIR/episode_NNN.png")
     plot.set_defaults(func=_plot)
 
     demo = commands.add_parser("demo", help="label the built-in Meta-World sample and plot a few episodes")
@@ -35,7 +39,10 @@ def register(subparsers) -> None:
 def _add_input(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("input", help=".npz with actions [N, 7] and optional episode_ends, fps")
     parser.add_argument("--fps", type=float, default=None, help="control frequency in Hz (default: the npz's fps)")
-    parser.add_argument("--stats", default=None, help="statistics JSON (default: computed from the input)")
+    parser.add_argument("--stats", default=None,
+                        help="the dataset's statistics JSON ({q01, q99} or OpenVLA's dataset_statistics.json); "
+                             "without it q01/q99 come from the input file itself, with a warning: on real data "
+                             "pass the dataset's statistics")
     parser.add_argument("--stats-key", default=None, help="dataset name inside an OpenVLA dataset_statistics.json")
     parser.add_argument("--signal", choices=("actions", "states"), default="actions",
                         help="what to label: the actions (default), or the realized end-effector path: the npz then "
@@ -55,8 +62,43 @@ def _inputs(args):
     if args.fps is None and episodes.fps is None:
         raise MotionInputError(f"{args.input}: no 'fps' field in the file; pass --fps")
     fps = check_fps(args.fps if args.fps is not None else episodes.fps, "--fps")
-    q01, q99 = load_stats(args.stats, args.stats_key) if args.stats else action_stats(episodes.actions)
+    if args.stats:
+        q01, q99 = load_stats(args.stats, args.stats_key)
+    else:
+        q01, q99 = action_stats(episodes.actions)
+        warn(f"no --stats: q01/q99 are computed from {args.input} itself; an action channel that holds only noise "
+             "then spans the whole range and can be labelled as motion. On real data pass the dataset's "
+             "statistics (motionvla data stats NAME --out dataset_statistics.json)")
     return episodes, fps, q01, q99
+
+
+def warn(message: str) -> None:
+    """One warning line on stderr (the CLI's convention, beside its one error line)."""
+    import sys
+
+    print(f"motionvla motion: warning: {message}", file=sys.stderr)
+
+
+IMAGE_SUFFIXES = (".png", ".pdf", ".svg")
+
+
+def plot_target(out: str, episode: int) -> "Path":
+    """Where `motion plot --out OUT` writes: OUT if it names an image file, OUT.png without a suffix,
+    OUT/episode_NNN.png for an existing directory or a path ending in a separator."""
+    import os
+    from pathlib import Path
+
+    from motionvla_jax.motion.errors import MotionInputError
+
+    path = Path(out)
+    if out.endswith((os.sep, "/")) or path.is_dir():
+        return path / f"episode_{episode:03d}.png"
+    if not path.suffix:
+        return path.with_name(path.name + ".png")
+    if path.suffix.lower() not in IMAGE_SUFFIXES:
+        raise MotionInputError(f"--out {out}: unsupported image type {path.suffix!r} "
+                               f"(use {', '.join(IMAGE_SUFFIXES)} or a directory)")
+    return path
 
 
 def _fixed_config(threshold):
@@ -94,7 +136,7 @@ def _label(args) -> int:
     return 0
 
 
-def _plot_one(episodes, i: int, fps: float, q01, q99, threshold, out) -> None:
+def _plot_one(episodes, i: int, fps: float, q01, q99, threshold, out):
     from motionvla_jax.motion.labeler import label
     from motionvla_jax.motion.plot import plot_episode
 
@@ -105,15 +147,17 @@ def _plot_one(episodes, i: int, fps: float, q01, q99, threshold, out) -> None:
     title = f"{episodes.source}, episode {i}, {len(actions)} steps at {fps:g} Hz"
     if episodes.instructions:
         title += f": {episodes.instructions[i]!r}"
-    plot_episode(actions, fps, [("adaptive", adaptive), (f"fixed (θ = {fixed_cfg.threshold:g})", fixed)], out, title)
+    return plot_episode(actions, fps, [("adaptive", adaptive), (f"fixed (θ = {fixed_cfg.threshold:g})", fixed)], out,
+                        title)
 
 
 def _plot(args) -> int:
     import sys
 
     episodes, fps, q01, q99 = _inputs(args)
-    _plot_one(episodes, args.episode, fps, q01, q99, args.threshold, args.out)
-    print(f"wrote {args.out}", file=sys.stderr)
+    episodes.episode(args.episode)  # a missing episode is refused before anything is computed
+    written = _plot_one(episodes, args.episode, fps, q01, q99, args.threshold, plot_target(args.out, args.episode))
+    print(f"wrote {written}", file=sys.stderr)
     return 0
 
 

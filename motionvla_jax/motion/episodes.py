@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import sys
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -13,7 +14,12 @@ import numpy as np
 
 from motionvla_jax.motion.config import AdaptiveConfig, FixedConfig
 from motionvla_jax.motion.errors import MotionInputError, where
-from motionvla_jax.motion.labeler import ACTION_DIMS, check_finite, check_fps, label_batch
+from motionvla_jax.motion.labeler import ACTION_DIMS, check_fps, label_batch
+from motionvla_jax.motion.magnitude import first_unrepresentable
+
+
+class IntegerActionsWarning(UserWarning):
+    """An episode file whose actions are integers (read as float64, said once)."""
 
 
 @dataclass(frozen=True)
@@ -67,46 +73,64 @@ def load_episode_file(path: str | Path, signal: str = "actions") -> EpisodeFile:
     and optionally `eef_euler [N, 3]` (radians); the returned `actions` are then the labeler's state signal
     (`labeler.state_signal`: the path's steps, rotation from eef_euler or else from the actions, the actions'
     gripper command).
+
+    Every problem with the file (not a zip, truncated, object arrays, wrong shapes, NaN/inf or values too large
+    to compute with) is one ``MotionInputError`` naming the file, and the episode, step and dimension where known.
     """
     path = Path(path)
     source = str(path)
     if not path.is_file():
         raise FileNotFoundError(f"{source}: no such file")
     try:
-        data = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as err:
-        raise MotionInputError(f"{source}: not a readable .npz file ({err})") from None
-    with data:
-        if "actions" not in data:
-            raise MotionInputError(f"{source}: missing field 'actions' (found {sorted(data.files)})")
-        actions = data["actions"]
-        if actions.ndim != 2 or actions.shape[1] != ACTION_DIMS or not np.issubdtype(actions.dtype, np.number):
-            raise MotionInputError(f"{where(source, field='actions')}: expected a numeric [N, 7] array, got shape "
-                                   f"{actions.shape} dtype {actions.dtype}")
-        if len(actions) == 0:
-            raise MotionInputError(f"{where(source, 0, field='actions')}: the episode is empty")
-        ends = check_episode_ends(data["episode_ends"], len(actions), source) if "episode_ends" in data else \
-            np.array([len(actions)], dtype=np.int64)
-        fps = check_fps(data["fps"], source) if "fps" in data else None
-        instructions = tuple(str(s) for s in data["instructions"]) if "instructions" in data else None
-        fields = {name: data[name] for name in ("eef_pos", "eef_euler") if name in data}
-        found = sorted(data.files)
-        if instructions is not None and len(instructions) != len(ends):
-            raise MotionInputError(f"{where(source, field='instructions')}: {len(instructions)} instructions for "
-                                   f"{len(ends)} episodes")
+        with np.load(path, allow_pickle=False) as data:
+            if not hasattr(data, "files"):
+                raise MotionInputError(f"{source}: a single .npy array, not an .npz archive with 'actions'")
+            fields = {name: data[name] for name in ("actions", "episode_ends", "fps", "instructions", "eef_pos",
+                                                    "eef_euler") if name in data.files}
+            found = sorted(data.files)
+    except MotionInputError:
+        raise
+    except Exception as err:  # BadZipFile, EOFError, object arrays (ValueError), zlib errors, ...
+        raise MotionInputError(f"{source}: not a readable .npz file ({type(err).__name__}: {err})") from None
+    if "actions" not in fields:
+        raise MotionInputError(f"{source}: missing field 'actions' (found {found})")
+    actions = fields["actions"]
+    if actions.ndim != 2 or actions.shape[1] != ACTION_DIMS or not np.issubdtype(actions.dtype, np.number) \
+            or np.issubdtype(actions.dtype, np.complexfloating):
+        raise MotionInputError(f"{where(source, field='actions')}: expected a numeric [N, 7] array, got shape "
+                               f"{actions.shape} dtype {actions.dtype} (real numbers only)")
+    if len(actions) == 0:
+        raise MotionInputError(f"{where(source, 0, field='actions')}: the episode is empty")
+    if not np.issubdtype(actions.dtype, np.floating):
+        warnings.warn(f"{where(source, field='actions')}: stored as {actions.dtype}; read as float64 (integer "
+                      "actions are usually a unit or export mistake)", IntegerActionsWarning, stacklevel=2)
+    ends = check_episode_ends(fields["episode_ends"], len(actions), source) if "episode_ends" in fields else \
+        np.array([len(actions)], dtype=np.int64)
+    fps = check_fps(fields["fps"], source) if "fps" in fields else None
+    instructions = _instructions(fields["instructions"], source) if "instructions" in fields else None
+    if instructions is not None and len(instructions) != len(ends):
+        raise MotionInputError(f"{where(source, field='instructions')}: {len(instructions)} instructions for "
+                               f"{len(ends)} episodes")
+    # NaN, inf and values so large that arithmetic on them overflows are refused alike; errors name the episode
+    # and the step inside it, not the row of the concatenated array.
+    refuse_unrepresentable(actions, ends, source, "actions")
     actions = actions.astype(np.float64)
-    # Errors name the episode and the step inside it, not the row of the concatenated array.
-    rows = np.argwhere(~np.isfinite(actions))
-    if rows.size:
-        row = int(rows[0][0])
-        i = int(np.searchsorted(ends, row, side="right"))
-        start = 0 if i == 0 else int(ends[i - 1])
-        check_finite(actions[None, start:ends[i]], np.array([ends[i] - start]), source, first_episode=i)
     if signal == "states":
         actions = _state_signal(fields, actions, ends, source, found)
     elif signal != "actions":
         raise MotionInputError(f"{source}: signal must be one of {SIGNALS}, got {signal!r}")
     return EpisodeFile(source, actions, ends, fps, instructions)
+
+
+def refuse_unrepresentable(values: np.ndarray, ends: np.ndarray, source: str, field: str) -> None:
+    """One error naming the episode, the step inside it and the dimension of the first NaN/inf or too-large value
+    of a concatenated [N, D] field (not the row of the concatenated array)."""
+    found_bad = first_unrepresentable(values)
+    if found_bad is not None:
+        row, dim, what = found_bad
+        i = int(np.searchsorted(ends, row, side="right"))
+        start = 0 if i == 0 else int(ends[i - 1])
+        raise MotionInputError(f"{where(source, i, row - start, field)}: {what} in dimension {dim}")
 
 
 def _state_signal(fields: dict, actions: np.ndarray, ends: np.ndarray, source: str, found: list) -> np.ndarray:
@@ -120,9 +144,11 @@ def _state_signal(fields: dict, actions: np.ndarray, ends: np.ndarray, source: s
         if name not in fields:
             continue
         arr = fields[name]
-        if arr.shape != (len(actions), 3) or not np.issubdtype(arr.dtype, np.number):
+        if arr.shape != (len(actions), 3) or not np.issubdtype(arr.dtype, np.number) \
+                or np.issubdtype(arr.dtype, np.complexfloating):
             raise MotionInputError(f"{where(source, field=name)}: expected a numeric [{len(actions)}, 3] array like "
                                    f"'actions', got shape {arr.shape} dtype {arr.dtype}")
+        refuse_unrepresentable(arr, ends, source, name)
         arrays[name] = arr.astype(np.float64)
     out = np.empty_like(actions)
     starts = np.concatenate([[0], ends[:-1]])
@@ -132,17 +158,32 @@ def _state_signal(fields: dict, actions: np.ndarray, ends: np.ndarray, source: s
     return out
 
 
+def _instructions(values: np.ndarray, source: str) -> tuple[str, ...]:
+    """Instruction strings; bytes (as RLDS stores text) are decoded as UTF-8, never shown as ``b'...'``."""
+    values = np.asarray(values)
+    if values.ndim != 1:
+        raise MotionInputError(f"{where(source, field='instructions')}: expected a 1-D array of strings, got shape "
+                               f"{values.shape}")
+    out = []
+    for i, value in enumerate(values.tolist()):
+        if isinstance(value, bytes):
+            try:
+                value = value.decode("utf-8")
+            except UnicodeDecodeError as err:
+                raise MotionInputError(f"{where(source, i, field='instructions')}: not UTF-8 text ({err})") from None
+        elif not isinstance(value, str):
+            raise MotionInputError(f"{where(source, i, field='instructions')}: expected text, got "
+                                   f"{type(value).__name__}")
+        out.append(value)
+    return tuple(out)
+
+
 def load_stats(path: str | Path, key: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """q01/q99 from `{"q01": [...], "q99": [...]}` or OpenVLA's `{name: {"action": {"q01": ..., "q99": ...}}}`."""
+    from motionvla_jax.atomic import read_json
+
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file")
-    try:
-        stats = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise MotionInputError(f"{path}: not a JSON file ({err})") from None
-    if not isinstance(stats, dict):
-        raise MotionInputError(f"{path}: expected a JSON object, got {type(stats).__name__}")
+    stats = read_json(path, error=MotionInputError)
     if "q01" not in stats:
         names = sorted(k for k, v in stats.items() if isinstance(v, dict) and "action" in v)
         if key is None:
@@ -151,12 +192,27 @@ def load_stats(path: str | Path, key: str | None = None) -> tuple[np.ndarray, np
                                        "choose one with --stats-key")
             key = names[0]
         if key not in names:
-            raise KeyError(f"{path}: no dataset {key!r} with 'action' statistics (found {', '.join(names)})")
+            raise MotionInputError(f"{path}: no dataset {key!r} with 'action' statistics (found "
+                                   f"{', '.join(names) or 'none'})")
         stats = stats[key]["action"]
+    if not isinstance(stats, dict):
+        raise MotionInputError(f"{path}: dataset {key!r}: 'action' must be a JSON object")
+    out = []
     for field in ("q01", "q99"):
         if field not in stats:
             raise MotionInputError(f"{path}: missing field {field!r}")
-    return np.asarray(stats["q01"], dtype=np.float64), np.asarray(stats["q99"], dtype=np.float64)
+        try:
+            values = np.asarray(stats[field], dtype=np.float64)
+        except (TypeError, ValueError):
+            raise MotionInputError(f"{path}: field {field!r} must be {ACTION_DIMS} numbers, got "
+                                   f"{str(stats[field])[:80]}") from None
+        if values.shape != (ACTION_DIMS,):
+            raise MotionInputError(f"{path}: field {field!r} must be {ACTION_DIMS} numbers, got shape {values.shape}")
+        found_bad = first_unrepresentable(values[None])
+        if found_bad is not None:
+            raise MotionInputError(f"{path}: field {field!r}: {found_bad[2]} in dimension {found_bad[1]}")
+        out.append(values)
+    return out[0], out[1]
 
 
 class Progress:
@@ -209,10 +265,10 @@ def write_labels(path: str | Path, codes_per_episode: list[np.ndarray]) -> int:
     """One JSON line per step: {"episode": i, "step": t, "motion": "..."}; returns the number of lines."""
     from motionvla_jax.motion.text import codes_to_texts
 
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    from motionvla_jax.atomic import atomic_path
+
     lines = 0
-    with path.open("w") as f:
+    with atomic_path(path) as tmp, open(tmp, "w") as f:  # a killed run leaves no half label file behind
         for i, codes in enumerate(codes_per_episode):
             for t, text in enumerate(codes_to_texts(codes)):
                 f.write(json.dumps({"episode": i, "step": t, "motion": text}) + "\n")
