@@ -30,6 +30,8 @@ def read_json(path: str | os.PathLike, *, expect: type | None = dict, error: typ
     """The content of JSON file ``path``; a missing file is ``FileNotFoundError``, invalid JSON or (with
     ``expect``) another top-level type is one ``error`` naming the file."""
     path = Path(path)
+    if path.is_dir():
+        raise error(f"{path}: is a directory, not a JSON file")
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file")
     try:
