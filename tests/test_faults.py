@@ -245,6 +245,35 @@ def test_kill_9_during_an_atomic_write_leaves_the_old_whole_file(tmp_path):
     assert target.read_text() == "{}"
 
 
+KILLED_CONVERT = """
+import sys, time
+from motionvla_jax.data import convert_format
+update = convert_format.Progress.update
+def slow_update(self, n=1):  # the real converter, paused after its first record so the parent can kill it
+    update(self, n)
+    print("converting", flush=True)
+    time.sleep(60)
+convert_format.Progress.update = slow_update
+convert_format.convert_tfrecord_to_array_record(sys.argv[1], sys.argv[2])
+"""
+
+
+def test_kill_9_during_data_convert_leaves_no_finished_looking_dir(tfrecord_dir, tmp_path, capsys):
+    out = tmp_path / "ar"
+    dst = out / NAME / "0.1.0"
+    proc = subprocess.Popen([sys.executable, "-c", KILLED_CONVERT, str(tfrecord_dir / NAME / "0.1.0"), str(dst)],
+                            cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "converting"
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert not dst.exists() and len(list(dst.parent.glob(f"0.1.0{atomic.PARTIAL_TAG}*"))) == 1
+    code, _, err = run_cli(capsys, "data", "convert", NAME, "--data-dir", tfrecord_dir, "--out-dir", out)
+    assert code == 0 and "left by an interrupted run" in err
+    assert len(sources.EpisodeSource(dst, "train")) == 3 and not list(dst.parent.glob("*partial*"))
+
+
 def test_half_written_output_dirs_are_recognised_and_replaced(tfrecord_dir, tmp_path, capsys):
     out = tmp_path / "ar"
     half = out / NAME / "0.1.0"
