@@ -117,8 +117,9 @@ def main() -> int:
         # warm-up: every kind of request once, so allocator pools and caches reach their working size
         rng = np.random.default_rng(0)
         warm = WebsocketClientPolicy(host="127.0.0.1", port=port)
-        for _ in range(20):
-            warm.infer({"observation/image": _image(rng), "prompt": "pick up the bowl"})
+        for i in range(20):  # both prompt shapes the clients send: plain and with a motion override
+            warm.infer({"observation/image": _image(rng), "prompt": f"task 0 step {i}"}
+                       | ({"motion": "move forward, close gripper"} if i % 2 else {}))
         bad_frames = malformed_frames(rng)
         with websockets.sync.client.connect(f"ws://127.0.0.1:{port}", max_size=None) as ws:
             ws.recv()
@@ -189,7 +190,9 @@ def main() -> int:
         print(f"malformed requests: {answered}/{args.malformed} answered with the expected error text by "
               f"{args.bad_clients} clients; their connections still served a valid request: "
               f"{all(b[1] for b in bad)}; /healthz after the run: {healthy}; server alive: {proc.poll() is None}")
-        print(f"server RSS: {rss_warm:.1f} MB after warm-up, peak {max(samples):.1f} MB, {rss_end:.1f} MB at the "
+        quarters = [samples[min(len(samples) - 1, int(q * (len(samples) - 1)))] for q in (0.25, 0.5, 0.75, 1.0)]
+        print(f"server RSS: {rss_warm:.1f} MB after warm-up; at 25/50/75/100% of the run "
+              f"{' / '.join(f'{q:.1f}' for q in quarters)} MB; peak {max(samples):.1f} MB; {rss_end:.1f} MB at the "
               f"end ({rss_end - rss_warm:+.1f} MB); load average {os.getloadavg()[0]:.1f}")
         passed = (ok == total and answered == args.malformed and all(b[1] for b in bad) and healthy
                   and proc.poll() is None and rss_end - rss_warm < 50)

@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
+from test_policy import random_module
 
 from motionvla_jax.models.generate import GenerateInputError, TokenFSM, candidate_logits, generate
 from motionvla_jax.models.qwen2 import Qwen2, QwenConfig, positions_from_valid
@@ -70,9 +71,7 @@ def test_grammar_rejects_what_the_labeler_never_writes(builder, grammar):
 @pytest.fixture(scope="module")
 def model():
     cfg = QwenConfig.preset("tiny", vocab=VOCAB)
-    graphdef, state = nnx.split(Qwen2(cfg, rngs=nnx.Rngs(0)))
-    rng = np.random.default_rng(3)  # larger weights than the init, so greedy choices vary (numpy: no compiles)
-    return nnx.merge(graphdef, jax.tree.map(lambda x: x + 0.3 * rng.normal(size=x.shape).astype(np.float32), state))
+    return random_module(lambda: Qwen2(cfg, rngs=nnx.Rngs(0)), seed=3)
 
 
 def _toy_fsm():
@@ -147,7 +146,7 @@ def test_candidate_logits_equal_full_logits_tied_and_untied(model):
     full = np.asarray(model.logits(hidden[:, None]))[:, 0]
     np.testing.assert_allclose(np.asarray(candidate_logits(model, hidden, ids)), full[:, np.asarray(ids)],
                                rtol=1e-6, atol=1e-5)
-    untied = Qwen2(model.cfg.replace(tie_embeddings=False), rngs=nnx.Rngs(1))
+    untied = random_module(lambda: Qwen2(model.cfg.replace(tie_embeddings=False), rngs=nnx.Rngs(1)), seed=1)
     full = np.asarray(untied.logits(hidden[:, None]))[:, 0]
     np.testing.assert_allclose(np.asarray(candidate_logits(untied, hidden, ids)), full[:, np.asarray(ids)], atol=1e-6)
 

@@ -25,12 +25,10 @@ STATS = {DATASET: {"action": {"q01": [-0.5, -0.4, -0.3, -0.2, -0.1, -0.05, 0.0],
                               "mask": [True] * 6 + [False]}}}
 
 
-def tiny_vla(seed=0):
-    """The tiny VLA on the real vocabulary with random weights filled host-side: eager (or jitted) init compiles
-    every initializer, which takes 20-30 s on a loaded 2-core box; this takes a fraction of a second."""
-    base = VLAConfig.preset("tiny")
-    cfg = base.replace(llm=base.llm.replace(vocab=151936), action_begin=QWEN.action_begin)
-    graphdef, state = nnx.split(nnx.eval_shape(lambda: VLA(cfg, rngs=nnx.Rngs(0))))
+def random_module(build, seed=0):
+    """``build()``'s module with random weights filled host-side (unit gains, zero biases, scaled normal kernels):
+    eager or jitted init compiles every initializer, 10-30 s on a loaded 2-core box; this takes a fraction of one."""
+    graphdef, state = nnx.split(nnx.eval_shape(build))
     rng = np.random.default_rng(seed)
 
     def fill(path, leaf):
@@ -44,6 +42,13 @@ def tiny_vla(seed=0):
         return jnp.asarray((std * rng.standard_normal(leaf.shape, np.float32)).astype(leaf.dtype))
 
     return nnx.merge(graphdef, jax.tree_util.tree_map_with_path(fill, state))
+
+
+def tiny_vla(seed=0):
+    """The tiny VLA on the real vocabulary (151936 rows, action ids at 151665), random weights."""
+    base = VLAConfig.preset("tiny")
+    cfg = base.replace(llm=base.llm.replace(vocab=151936), action_begin=QWEN.action_begin)
+    return random_module(lambda: VLA(cfg, rngs=nnx.Rngs(0)), seed)
 
 
 def data_config(stage="finetune", **kw):
@@ -128,7 +133,11 @@ def test_batch_rows_equal_single_calls_and_mix_overrides(policy):
         single = policy.infer(images[b], instructions[b], motion=motions[b])
         np.testing.assert_array_equal(batch.action_ids[b], single.action_ids)
         assert batch.motions[b] == single.motion
-    assert policy.compiled_programs() == 2  # batch 1 and batch 3
+    compiled = policy.compiled_programs()  # one per (prompt bucket, batch size) seen so far
+    policy.infer_batch(images[::-1], instructions[::-1], motions[::-1])
+    for b in range(3):
+        policy.infer(images[b], instructions[b], motion=motions[b])
+    assert policy.compiled_programs() == compiled  # the same shapes again: nothing new to compile
     with pytest.raises(PolicyInputError, match="equally many"):
         policy.infer_batch(images, instructions[:2])
     with pytest.raises(PolicyInputError, match=r"motions\[2\]"):
@@ -156,7 +165,7 @@ def test_action_only_and_pretrain_checkpoints(model):
 
 
 def test_metadata_crop_and_input_errors(model, policy):
-    assert [policy.padded_length(n) for n in (1, 32, 33, 64, 100, 112)] == [32, 32, 64, 64, 112, 112]
+    assert [policy.padded_length(n) for n in (1, 16, 17, 64, 100, 112)] == [16, 16, 32, 64, 112, 112]
     meta = policy.metadata
     assert meta["image_size"] == 28 and meta["unnorm_key"] == DATASET and meta["unnorm_keys"] == [DATASET]
     assert meta["control_hz"] == 20.0 and meta["generates_motion"] and meta["center_crop"] is False

@@ -116,7 +116,7 @@ class Policy:
 
     def __init__(self, model, config, statistics: Mapping[str, Any], *, unnorm_key: str | None = None,
                  tokenizer=None, temperature: float = 0.0, seed: int = 0, center_crop: bool | None = None,
-                 prompt_len: int | None = None, prompt_bucket: int = 32, checkpoint: str | None = None,
+                 prompt_len: int | None = None, prompt_bucket: int = 16, checkpoint: str | None = None,
                  step: int | None = None):
         data = config.data if hasattr(config, "data") else config  # TrainConfig or PipelineConfig
         self.config, self.data_config, self.model = config, data, model
