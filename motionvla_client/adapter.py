@@ -13,6 +13,7 @@ import dataclasses
 import time
 import urllib.error
 import urllib.request
+import warnings
 from collections.abc import Mapping
 from typing import Any, Protocol
 
@@ -89,7 +90,10 @@ class ServerPolicy:
                             f"websockets dm-tree pillow ({err})") from None
         self.address = f"{host}:{port}"
         try:
-            self._client = WebsocketClientPolicy(host=host, port=port)
+            with warnings.catch_warnings():  # openpi-client 0.1.2 calls websockets' sync connect() outside a
+                warnings.filterwarnings(   # context manager; websockets >= 15 warns about it on every connection
+                    "ignore", message=r"connect\(\) must be used as a context manager", category=DeprecationWarning)
+                self._client = WebsocketClientPolicy(host=host, port=port)
         except OSError as err:
             raise ServerError(f"cannot connect to the policy server at {self.address}: {err}") from None
         metadata = self._client.get_server_metadata()
