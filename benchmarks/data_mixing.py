@@ -7,7 +7,7 @@ flattens them into frames and draws from a shuffle buffer of 256k frames (its co
 for OXE). This pipeline shuffles episodes globally and steps within blocks (``data/order.py``), so that every step of
 an episode comes from one read of it; ``shuffle_frames`` sizes the blocks by a frame budget (block episodes =
 budget x the dataset's sampling probability / its mean episode length; the episode cache holds one block per
-dataset and 10% more) instead of a fixed episode count (two blocks of 32 cached). Here both reading orders are run on the
+dataset and 10% more, ``order.budget_blocks``) instead of a fixed episode count (two blocks of 32 cached). Here both reading orders are run on the
 index only (no images), at the paper's batch sizes, over episode counts and mean lengths close to the releases
 (approximate: they set the scale, the comparison does not depend on the exact values). Printed: mean distinct
 episodes per global batch and the frames a process keeps resident for it, ours / baseline.
@@ -20,7 +20,7 @@ import argparse
 import numpy as np
 
 from motionvla_jax.data.mixture import mixture_weights
-from motionvla_jax.data.order import block_shuffle_order
+from motionvla_jax.data.order import block_shuffle_order, budget_blocks
 
 # (episodes, mean steps) of the releases, approximately.
 OXE7 = {"furniture_bench": (5100, 800), "jaco_play": (976, 72), "taco_play": (3242, 62), "viola": (135, 570),
@@ -39,10 +39,10 @@ def ours(datasets, batch, batches, frames, rng):
     names = list(datasets)
     probs = mixture_weights([1.0] * len(names), [int(lengths[n].sum()) for n in names])
     streams, resident = {}, 0
-    for name, p in zip(names, probs):
-        # The budget is what one reader holds: about one block per dataset (the LRU cache keeps 10% more), split by
-        # sampling probability; the fixed default keeps two blocks of 32 episodes per dataset.
-        block = max(1, round(frames * p / 1.1 / lengths[name].mean())) if frames else 32
+    # The pipeline's own sizing (PipelineConfig.shuffle_frames): about one block per dataset resident, 10% more
+    # cached; the fixed default keeps two blocks of 32 episodes per dataset.
+    blocks = budget_blocks(frames, probs, [lengths[n].mean() for n in names]) if frames else [32] * len(names)
+    for name, block in zip(names, blocks):
         order = block_shuffle_order(lengths[name], block, rng)
         episode_of_row = np.repeat(np.arange(len(lengths[name])), lengths[name])
         streams[name] = episode_of_row[order]

@@ -32,7 +32,10 @@ def test_presets_hold_the_papers_hyperparameters():
     assert fine.data.datasets == ("libero_goal_no_noops",) and wo.data.datasets == ("bridge_orig",)
     assert pre.model.llm.hidden == 2048 and fine.model.llm.hidden == 896 and fine.data.image_size == 224
     assert fine.model.llm.dtype == "bfloat16" and fine.model.llm.param_dtype == "float32"
-    assert presets.get("0.5b-pretrain-oxe7-rawmotion").data.motion_method == "fixed"
+    raw = presets.get("0.5b-pretrain-oxe7-rawmotion").data
+    assert [raw.labeler_for(n).method for n in raw.datasets] == ["fixed"] * 7
+    assert raw.labeler_for("jaco_play").fixed_relative_threshold == 0.5
+    assert presets.get("0.5b-pretrain-oxe7").data.labeler_for("jaco_play").method == "adaptive"
     tiny = presets.get("tiny-finetune-libero_spatial")
     assert tiny.model.llm.vocab == 151936 and tiny.model.action_begin == 151665 and tiny.data.image_size == 28
 

@@ -36,6 +36,17 @@ def block_shuffle_order(episode_lengths: np.ndarray, block_episodes: int, rng: n
     return rows[np.lexsort((keys, block))]
 
 
+def budget_blocks(frames: int, probabilities, mean_lengths) -> list[int]:
+    """Episodes per block for each dataset of a mixture from a frame budget (see ``PipelineConfig.shuffle_frames``):
+    a reader needs about one block of each dataset resident, so the budget is split by sampling probability."""
+    return [max(1, int(round(frames * float(p) / max(float(m), 1.0)))) for p, m in zip(probabilities, mean_lengths)]
+
+
+def budget_cache(blocks) -> int:
+    """Episode-cache capacity for those blocks: one block per dataset, 10% more, and one spare episode each."""
+    return int(np.ceil(1.1 * sum(blocks))) + len(blocks)
+
+
 class BlockShuffleMapDataset(grain.MapDataset):
     """The rows of one dataset in block-shuffled order; index ``i >= len`` reads epoch ``i // len``."""
 

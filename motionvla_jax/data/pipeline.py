@@ -207,6 +207,7 @@ def order_settings(config: PipelineConfig, process_index: int | None, process_co
     return {"datasets": list(config.datasets), "weights": list(config.weights) if config.weights else None,
             "balance_by_size": config.balance_by_size, "split": config.split, "seed": config.seed,
             "shuffle": config.shuffle, "shuffle_block_episodes": config.shuffle_block_episodes,
+            "shuffle_frames": config.shuffle_frames,
             "num_epochs": config.num_epochs,
             "process_index": jax.process_index() if process_index is None else int(process_index),
             "process_count": jax.process_count() if process_count is None else int(process_count)}
@@ -432,15 +433,24 @@ def build_pipeline(
                                             balance=config.balance_by_size)
     counter.log()
 
+    if config.shuffle_frames is not None:
+        means = [len(p.index) / max(int(np.count_nonzero(p.index.episode_lengths)), 1) for p in plans]
+        blocks = order.budget_blocks(config.shuffle_frames, probabilities, means)
+        if config.episode_cache is None:
+            config = dataclasses.replace(config, episode_cache=order.budget_cache(blocks))
+        logger.info("shuffle budget %d frames: blocks of %s episodes, episode cache %d", config.shuffle_frames,
+                    dict(zip(names, blocks)), config.cache_episodes)
+    else:
+        blocks = [config.shuffle_block_episodes] * len(plans)
     per_dataset = []
     for i, plan in enumerate(plans):
         rows = np.concatenate([np.full((len(plan.index), 1), i, np.int32), plan.index.rows], axis=1)
         if not config.shuffle:
             ds = grain.MapDataset.source(rows)
-        elif config.shuffle_block_episodes is None:
+        elif blocks[i] is None:
             ds = grain.MapDataset.source(rows).shuffle(seed=_derived_seed(config.seed, i))
         else:
-            ds = order.BlockShuffleMapDataset(rows, plan.index.episode_lengths, config.shuffle_block_episodes,
+            ds = order.BlockShuffleMapDataset(rows, plan.index.episode_lengths, blocks[i],
                                               _derived_seed(config.seed, i))
         per_dataset.append(ds.repeat(config.num_epochs))
     tokenizer = BackendTokenizer.from_hf(load_qwen_tokenizer(config.tokenizer_path))

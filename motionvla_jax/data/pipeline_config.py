@@ -104,6 +104,11 @@ class PipelineConfig:
     # Steps are shuffled within blocks of this many episodes (episodes themselves globally): one episode read serves
     # all its steps (order.py). None = step-level global shuffle, which reads a whole episode for most samples.
     shuffle_block_episodes: int | None = 32
+    # A frame budget for the step shuffle instead of a fixed block: each dataset's block holds about
+    # shuffle_frames x (its sampling probability) / (its mean episode length) episodes, and the episode cache one
+    # block per dataset and 10% more, so a reader keeps about shuffle_frames frames (images stay encoded) and reads
+    # every episode once per epoch. OpenVLA's shuffle buffer is 256k frames. None = shuffle_block_episodes.
+    shuffle_frames: int | None = None
     num_epochs: int | None = None  # None repeats forever (training)
     strict: bool = False  # raise on bad data instead of skipping and counting it
     num_workers: int = 0  # grain worker processes (0 = load in this process)
@@ -136,7 +141,7 @@ class PipelineConfig:
         for name in ("batch_size", "seq_len", "image_size", "prefetch", "read_threads"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"PipelineConfig.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("shuffle_block_episodes", "episode_cache"):
+        for name in ("shuffle_block_episodes", "episode_cache", "shuffle_frames"):
             if getattr(self, name) is not None and int(getattr(self, name)) < 1:
                 raise ValueError(f"PipelineConfig.{name} must be None or >= 1, got {getattr(self, name)}")
         if self.num_workers < 0:

@@ -3,7 +3,7 @@
 Names are ``{size}-{stage}-{mixture}``: sizes ``tiny`` (runs the real code path on a CPU), ``0.5b``, ``1.5b``, ``3b``;
 stages ``pretrain`` (motion-only, stage 1), ``finetune`` (motion + action, stage 2) and ``action_only`` (the paper's
 "w/o motion" arm); mixtures ``oxe7`` (stage 1 only) and the four LIBERO suites and ``bridge`` (stage 2 only), as the
-paper uses them. ``{size}-pretrain-oxe7-rawmotion`` pretrains on the fixed-threshold baseline's labels (the paper's
+paper uses them. ``{size}-pretrain-oxe7-rawmotion`` pretrains on the fixed-threshold baseline's labels tuned per dataset (the paper's
 "raw motion" ablation row). The "from scratch" arm is a finetune preset with ``init.kind=random`` (the default);
 stage 2 after stage 1 sets ``--init.kind checkpoint --init.checkpoint STAGE1_WORKDIR``.
 
@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import fnmatch
 
-from motionvla_jax.data.pipeline_config import PipelineConfig
+from motionvla_jax.data.pipeline_config import MotionLabeler, PipelineConfig
 from motionvla_jax.models.vla import VLAConfig
 from motionvla_jax.train.config import (CheckpointConfig, EvalConfig, LogConfig, MeshConfig, OptimConfig,
                                         TrainConfigError,
@@ -64,9 +64,16 @@ def _model(size: str) -> VLAConfig:
 def _build(size: str, stage: str, mixture: str, *, raw_motion: bool = False) -> TrainConfig:
     tiny = size == "tiny"
     model = _model(size)
+    # "raw motion": the ECoT-style fixed-threshold labeler, its threshold tuned per dataset as the paper did: 0.5 x
+    # each dataset's largest x/y/z half-range of the labeler input (the median of the best per-source values on the
+    # physical benchmark, docs/motion.md).
+    labelers = tuple((name, MotionLabeler(method="fixed", fixed_relative_threshold=0.5))
+                     for name in MIXTURES[mixture]) if raw_motion else ()
     data = PipelineConfig(
         datasets=MIXTURES[mixture], data_dir="", stage=stage, seq_len=SEQ_LEN, image_size=model.dino.image_size,
-        motion_method="fixed" if raw_motion else "adaptive", log_every_s=600.0 if tiny else 60.0,
+        motion_labelers=labelers, log_every_s=600.0 if tiny else 60.0,
+        # OpenVLA's 256k-frame shuffle buffer, as a frame budget for the block shuffle (benchmarks/data_mixing.py)
+        shuffle_frames=None if tiny else 256_000,
     )
     pretrain = stage == "pretrain"
     name = f"{size}-{stage}-{mixture}" + ("-rawmotion" if raw_motion else "")
