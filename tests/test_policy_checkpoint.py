@@ -1,5 +1,5 @@
 """From a real training run to a served policy: train() 2 steps on a fixture, Policy.from_checkpoint, `motionvla serve`
-argument path with the openpi client, and `motionvla analyze embeddings --compare` on the checkpoint."""
+argument path with the openpi client, and `motionvla analyze embeddings --compare` and `motionvla analyze motion` on the checkpoint."""
 
 import dataclasses
 import json
@@ -23,7 +23,7 @@ DATASET = "libero_spatial_no_noops"
 
 
 @pytest.fixture(scope="module")
-def workdir(tmp_path_factory):
+def run(tmp_path_factory):
     root = tmp_path_factory.mktemp("rlds")
     fixtures.write_fixture(DATASET, root, num_episodes=2, seed=0, num_steps=(8, 10))
     base = presets.get("tiny-finetune-libero_spatial")
@@ -32,7 +32,12 @@ def workdir(tmp_path_factory):
                           log=dataclasses.replace(base.log, progress=False, tensorboard=False))
     out = tmp_path_factory.mktemp("run")
     train(config, str(out))
-    return out
+    return out, root
+
+
+@pytest.fixture(scope="module")
+def workdir(run):
+    return run[0]
 
 
 def test_trained_checkpoint_serves_through_the_cli_path(workdir):
@@ -67,3 +72,15 @@ def test_analyze_embeddings_cli_compares_two_checkpoints(workdir, tmp_path, caps
     assert summary[0]["counts"] == {"ordinary": 200, "motion": 25, "action": 256}
     assert "gap" in capsys.readouterr().out and out.stat().st_size > 10_000
     assert main(["analyze", "embeddings", "--checkpoint", str(tmp_path / "none"), "--out", str(out)]) == 2
+
+
+def test_analyze_motion_cli_reports_accuracy_and_l1(run, tmp_path, capsys):
+    workdir, data_dir = run
+    out = tmp_path / "motion.json"
+    assert main(["analyze", "motion", "--checkpoint", str(workdir), "--data-dir", str(data_dir), "--split", "train",
+                 "--max-samples", "3", "--batch-size", "1", "--out", str(out)]) == 0
+    (report,) = json.loads(out.read_text())
+    assert report["dataset"] == DATASET and report["samples"] == 3 and 0.0 <= report["exact"] <= 1.0
+    assert set(report["per_part"]) == {"x", "y", "z", "tilt", "rotate", "gripper"}
+    assert report["action_l1"] > 0 and report["oracle_action_l1"] > 0
+    assert "motion exact" in capsys.readouterr().out and out.with_suffix(".png").exists()
