@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from motionvla_jax.motion import AdaptiveConfig, FixedConfig, action_stats, label_batch
+from motionvla_jax.motion import AdaptiveConfig, FixedConfig, action_stats, default_config, label_batch
 from motionvla_jax.motion.segments import false_segments, step_accuracy
 from motionvla_jax.motion.synthetic import SYNTHETIC_TUNED, Condition, make_dataset, pad_episodes
 
@@ -104,8 +104,10 @@ def physical_ablations(config: AdaptiveConfig) -> dict[str, AdaptiveConfig]:
         "no distinct fast window (fast_s = mid_s)": replace(config, fast_s=config.mid_s),
         "no distinct slow window (slow_s = mid_s)": replace(config, slow_s=config.mid_s),
         "T_base of eq. 1 = 0.02 (per-axis floors)": replace(config, axis_thresholds=(0.02,) * 6),
-        "lower gates (move 0.08, angle 0.06)": replace(config, move_threshold=0.08, angle_threshold=0.06),
-        "higher gates (move 0.16, angle 0.12)": replace(config, move_threshold=0.16, angle_threshold=0.12),
+        "lower gates (move and angle T x 2/3)": replace(config, move_threshold=config.move_threshold * 2 / 3,
+                                                        angle_threshold=config.angle_threshold * 2 / 3),
+        "higher gates (move and angle T x 4/3)": replace(config, move_threshold=config.move_threshold * 4 / 3,
+                                                         angle_threshold=config.angle_threshold * 4 / 3),
         "per-dimension normalization (scale)": replace(config, normalization="scale"),
         "literal affine normalization": replace(config, normalization="affine"),
         "no majority vote (smooth_s = 0)": replace(config, smooth_s=0.0),
@@ -115,6 +117,8 @@ def physical_ablations(config: AdaptiveConfig) -> dict[str, AdaptiveConfig]:
         "no controller-lag delay (delay_s = 0)": replace(config, delay_s=0.0),
         "gripper look-ahead only (0.45 s, no behind)": replace(config, gripper_s=0.45, gripper_behind_s=0.0),
         "last step not continued": replace(config, continue_last=False),
+        "no speed floors (move_floor = angle_floor = None)": replace(config, move_floor=None, angle_floor=None),
+        "the action defaults (AdaptiveConfig())": AdaptiveConfig(),
     }
 
 
@@ -126,9 +130,12 @@ def physical(args) -> int:
         print(f"{args.data}: missing; run benchmarks/motion_physical/generate.py first", file=sys.stderr)
         return 2
     sources = bench.load(args.split, Path(args.data))
-    config = AdaptiveConfig()
     signals = args.signals.split(",")
-    variants = physical_ablations(config) if args.ablations else {}
+    # Each signal has its defaults (motion.default_config): the state preset has physical speed floors.
+    configs = {(sig, name): default_config(sig, euler=src.eef_euler is not None)
+               for sig in signals for name, src in sources.items()}
+    variants = {key: physical_ablations(cfg) for key, cfg in configs.items()} if args.ablations else {}
+    names = tuple(next(iter(variants.values()))) if variants else ()
     cols = ("exact", "move", "tilt", "rotate", "gripper", "tol", "nonstop", "overseg")
     print(f"physical benchmark, split {args.split!r}: " + ", ".join(
         f"{n} {sum(len(t) for t in s.truth)} steps at {s.fps:g} Hz" for n, s in sources.items()))
@@ -137,14 +144,14 @@ def physical(args) -> int:
     start = time.perf_counter()
     for sig in signals:
         for name, src in sources.items():
-            adaptive = bench.scores(bench.label_adaptive(src, sig, config), src.truth, src.fps)
+            adaptive = bench.scores(bench.label_adaptive(src, sig, configs[(sig, name)]), src.truth, src.fps)
             rel, fixed = bench.tuned_fixed(src, sig)
             for method, acc, extra in (("adaptive", adaptive, ""), ("fixed", fixed, f"   {rel:.3g}")):
                 r = bench.rates(acc)
                 print(f"{sig:<8} {name:<11} {method:<9} " + " ".join(
                     f"{r[c]:>7.3f}" if c == "overseg" else f"{r[c]:>7.1%}" for c in cols) + extra)
                 pooled.setdefault((sig, method, name in bench.TELEOP), []).append(acc)
-            for vname, cfg in variants.items():
+            for vname, cfg in variants.get((sig, name), {}).items():
                 acc = bench.scores(bench.label_adaptive(src, sig, cfg), src.truth, src.fps)
                 pooled.setdefault((sig, vname, name in bench.TELEOP), []).append(acc)
         print(f"  [{sig} done, {time.perf_counter() - start:.0f}s]", file=sys.stderr, flush=True)
@@ -163,7 +170,7 @@ def physical(args) -> int:
         print()
         print(f"{'ablation (adaptive, exact match)':<48} " + " ".join(f"{s + ' teleop':>15} {s + ' all':>12}"
                                                                        for s in signals))
-        for vname in ("adaptive (defaults)",) + tuple(variants):
+        for vname in ("adaptive (defaults)",) + names:
             key = "adaptive" if vname == "adaptive (defaults)" else vname
             cells = []
             for sig in signals:

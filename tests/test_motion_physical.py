@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from motionvla_jax.motion import (AdaptiveConfig, FixedConfig, MotionInputError, codes_to_texts, label,
-                                  state_signal)
+from motionvla_jax.motion import (STATE_CONFIG, AdaptiveConfig, FixedConfig, MotionInputError, action_stats,
+                                  codes_to_texts, default_config, label, state_signal)
 
 ROOT = Path(__file__).resolve().parents[1]
 FPS = 20.0
@@ -68,6 +68,36 @@ def test_last_step_continues_the_final_motion(method):
     off = FixedConfig(repeat_last=False) if method == "fixed" else AdaptiveConfig(continue_last=False, smooth_s=0,
                                                                                   delay_s=0, gap_s=0)
     assert codes_to_texts(label(signal, FPS, Q01 * 0.05, Q99 * 0.05, method=method, config=off))[-1] == "stop"
+
+
+@pytest.mark.parametrize("speed, moves", [(0.03, False), (0.2, True)])
+def test_state_speed_floor_is_in_metres_per_second(speed, moves):
+    """A path that only ever creeps at 3 cm/s is its own dataset's largest motion: the scale-free action defaults
+    call it a move, the state preset's 6 cm/s floor calls it stop; 20 cm/s is a move for both."""
+    steps = 60
+    pos = np.zeros((steps, 3))
+    pos[20:, 0] = np.arange(steps - 20) * speed / FPS  # still, then a steady push forward
+    actions = np.zeros((steps, 7))
+    actions[:, 6] = 1.0
+    signal = state_signal(pos, actions, np.zeros((steps, 3)))
+    q01, q99 = action_stats(signal)
+    relative = codes_to_texts(label(signal, FPS, q01, q99, config=AdaptiveConfig()))
+    physical = codes_to_texts(label(signal, FPS, q01, q99, config=default_config("states")))
+    assert relative[25:55] == ["move forward"] * 30
+    assert physical[25:55] == (["move forward"] if moves else ["stop"]) * 30
+
+
+def test_default_configs_per_signal():
+    assert default_config("actions") == AdaptiveConfig()  # no floors: action units are a dataset's convention
+    assert AdaptiveConfig().move_floor is None and AdaptiveConfig().angle_floor is None
+    assert default_config("states") is STATE_CONFIG and STATE_CONFIG.move_floor > 0 and STATE_CONFIG.angle_floor > 0
+    no_euler = default_config("states", euler=False)  # rotation from the actions: relative rotation gate
+    assert no_euler.angle_floor is None and no_euler.angle_threshold == AdaptiveConfig().angle_threshold
+    assert no_euler.move_floor == STATE_CONFIG.move_floor
+    with pytest.raises(ValueError, match="signal must be"):
+        default_config("images")
+    with pytest.raises(ValueError, match="move_floor must be None or >= 0"):
+        AdaptiveConfig(move_floor=-0.1)
 
 
 def test_state_signal_uses_the_path_and_the_actions_rotation_without_euler():

@@ -44,6 +44,7 @@ def adaptive_configs(draw):
         extend=draw(st.booleans()), gripper_behind_s=draw(st.sampled_from([0.0, 0.2, 0.5])),
         gap_s=draw(st.sampled_from([0.0, 0.1, 0.3])), delay_s=draw(st.sampled_from([0.0, 0.1, 0.4])),
         continue_last=draw(st.booleans()),
+        move_floor=draw(st.sampled_from([None, 0.0, 0.5, 4.0])), angle_floor=draw(st.sampled_from([None, 1.0])),
         direction=draw(st.sampled_from(["forward", "backward"])),
         normalization=draw(st.sampled_from(["group", "scale", "affine"])), clip=draw(st.sampled_from([0.5, 1.0])))
 

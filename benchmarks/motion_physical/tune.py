@@ -7,6 +7,8 @@ Objective: mean exact match over the sources (teleop weighted 4:1 against Meta-W
 penalty of 0.2 per unit of over-segmentation outside 0.8-1.3.
 
     .venv/bin/python benchmarks/motion_physical/tune.py [--trials 300] [--rounds 2]
+    .venv/bin/python benchmarks/motion_physical/tune.py --signals states --from-defaults --floors --trials 400
+        (the state preset, motion.STATE_CONFIG: the speed floors are searched too; state input only)
 """
 
 from __future__ import annotations
@@ -48,7 +50,7 @@ def make(values: dict) -> AdaptiveConfig | None:
 
 
 def values_of(cfg: AdaptiveConfig) -> dict:
-    out = {k: getattr(cfg, k) for k in SPACE if hasattr(cfg, k)}
+    out = {k: getattr(cfg, k) or 0.0 for k in SPACE if hasattr(cfg, k)}
     out["xyz_base"], out["angle_base"] = cfg.axis_thresholds[0], cfg.axis_thresholds[3]
     return out
 
@@ -73,6 +75,10 @@ def main(argv=None) -> int:
     parser.add_argument("--signals", default="actions,states")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--data", default=str(bench.DATA))
+    parser.add_argument("--from-defaults", action="store_true",
+                        help="start from AdaptiveConfig() instead of the original start point")
+    parser.add_argument("--floors", action="store_true",
+                        help="also search the physical speed floors (state input only: run with --signals states)")
 
     args = parser.parse_args(argv)
 
@@ -81,7 +87,11 @@ def main(argv=None) -> int:
     signals = tuple(args.signals.split(","))
     sources = bench.load("tune", Path(args.data))
     rng = np.random.default_rng(args.seed)
-    best_cfg = make(START)
+    best_cfg = AdaptiveConfig() if args.from_defaults else make(START)
+    if args.floors:
+        SPACE.update(move_floor=(0.0, 0.2, False), angle_floor=(0.0, 1.0, False))
+        best_cfg = dataclasses.replace(best_cfg, move_floor=best_cfg.move_floor or 0.05,
+                                       angle_floor=best_cfg.angle_floor or 0.3)
     best, _ = objective(sources, best_cfg, signals)
     for _ in tqdm(range(args.trials), desc="random search around the start"):
         vals = {k: v * float(np.exp(rng.normal(0, 0.35))) if v else float(rng.uniform(0, 0.1))

@@ -3,7 +3,7 @@
 Pure numpy; imports nothing else of the package. See docs/motion.md.
 """
 
-from motionvla_jax.motion.config import AdaptiveConfig, FixedConfig, window_steps
+from motionvla_jax.motion.config import STATE_CONFIG, AdaptiveConfig, FixedConfig, default_config, window_steps
 from motionvla_jax.motion.errors import MotionInputError
 from motionvla_jax.motion.labeler import from_states, label, label_batch, state_signal
 from motionvla_jax.motion.normalize import action_stats
@@ -14,9 +14,11 @@ __all__ = [
     "CODE_FIELDS",
     "FixedConfig",
     "MotionInputError",
+    "STATE_CONFIG",
     "action_stats",
     "code_to_text",
     "codes_to_texts",
+    "default_config",
     "from_states",
     "label",
     "label_batch",

@@ -61,8 +61,9 @@ class AdaptivePlan:
     slope: np.ndarray  # [6] u = x * slope - offset
     offset: np.ndarray
     gate2_fast: np.ndarray  # [4] (2 T_g)^2: the fast window fires above it
-    gate2: np.ndarray  # [4] T_g^2: mid and slow windows
-    floor2: np.ndarray  # [4] (T_g / (2 W_s))^2: every step of a firing slow window is faster
+    gate2_mid: np.ndarray  # [4] T_g^2 (or the speed floor's displacement over W_m, if larger): mid window
+    gate2_slow: np.ndarray  # [4] the same for the slow window
+    floor2: np.ndarray  # [4] (gate_slow / (2 W_s))^2: every step of a firing slow window is faster
     base: np.ndarray  # [6] T_base_i of eq. 1
     beta: np.float32
     share2: np.float32  # axis_share^2
@@ -79,15 +80,25 @@ class AdaptivePlan:
 
 def adaptive_plan(config: AdaptiveConfig, fps: float, q01: np.ndarray, q99: np.ndarray) -> AdaptivePlan:
     w_fast, w_mid, w_slow = (window_steps(s, fps) for s in (config.fast_s, config.mid_s, config.slow_s))
-    gate = np.array((config.move_threshold,) + (config.angle_threshold,) * 3)
     slope, offset = pose_scale(q01, q99, config.normalization, F32)
+    gate = np.array((config.move_threshold,) + (config.angle_threshold,) * 3)
+    # Physical speed floors (state input in metres and radians): a window must also cover floor * W of the
+    # group's own units, i.e. floor * W * slope / fps in normalized seconds (D = W * mean(x) * slope).
+    floor = np.array((config.move_floor or 0.0,) + (config.angle_floor or 0.0,) * 3)
+    unit = np.array((float(np.max(slope[:3])),) + tuple(float(v) for v in slope[3:6])) / fps
+
+    def floored(w: int) -> np.ndarray:
+        return np.maximum(gate, floor * (w / fps) * unit)
+
+    gate_fast, gate_mid, gate_slow = 2.0 * floored(w_fast), floored(w_mid), floored(w_slow)
     return AdaptivePlan(
         fps=fps, w_fast=w_fast, w_mid=w_mid, w_slow=w_slow, tau=window_steps(config.tau_s, fps),
         w_grip=window_steps(config.gripper_s, fps), w_grip_behind=half_width_steps(config.gripper_behind_s, fps),
         half=half_width_steps(config.smooth_s, fps), gap=half_width_steps(config.gap_s, fps),
         delay=half_width_steps(config.delay_s, fps),
-        slope=slope, offset=offset, gate2_fast=((2.0 * gate) ** 2).astype(F32), gate2=(gate ** 2).astype(F32),
-        floor2=((gate / (2.0 * w_slow / fps)) ** 2).astype(F32), base=np.asarray(config.axis_thresholds, F32),
+        slope=slope, offset=offset, gate2_fast=(gate_fast ** 2).astype(F32), gate2_mid=(gate_mid ** 2).astype(F32),
+        gate2_slow=(gate_slow ** 2).astype(F32), floor2=((gate_slow / (2.0 * w_slow / fps)) ** 2).astype(F32),
+        base=np.asarray(config.axis_thresholds, F32),
         beta=F32(config.beta), share2=F32(config.axis_share ** 2))
 
 
@@ -181,7 +192,7 @@ def _label_chunk(x: np.ndarray, lengths: np.ndarray, plan: AdaptivePlan, config:
     # Displacements of a zero step and of the slow, mid and fast windows side by side (in rising priority):
     # displacement column 1 + k * total + t is window k's at step t, and one gather picks each step's.
     windows = (plan.w_slow, plan.w_mid, plan.w_fast)
-    gates = (plan.gate2, plan.gate2, plan.gate2_fast)
+    gates = (plan.gate2_slow, plan.gate2_mid, plan.gate2_fast)
     sums = scratch.windows("u", u, np.add)
     disp = scratch.get("disp", (6, 1 + 3 * total), F32)
     disp[:, 0] = 0.0

@@ -10,7 +10,7 @@ reported on its held-back split by `benchmarks/motion_quality.py` (numbers and r
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 Direction = Literal["forward", "backward"]
@@ -62,6 +62,10 @@ class AdaptiveConfig:
       stop): a command moves the hand only after the controller's lag (an extension for action input; 0 = off).
     continue_last: the last step of an episode copies the code of the step before it (the annotation guide: the
       last step continues the final motion; ECoT does the same). A state path has no motion after its last state.
+    move_floor, angle_floor: physical speed floors for **state input only** (m/s of the hand, rad/s of each
+      base-frame rotation axis; None = off): a window fires only if it also covers floor * its length in the
+      input's own units. They break scale invariance on purpose (metres and radians are physical); never set
+      them for action input, whose units are a dataset's convention (`STATE_CONFIG` sets them).
     """
 
     fast_s: float = 0.1
@@ -84,6 +88,8 @@ class AdaptiveConfig:
     gap_s: float = 0.26
     delay_s: float = 0.035
     continue_last: bool = True
+    move_floor: float | None = None
+    angle_floor: float | None = None
 
     def __post_init__(self) -> None:
         name = type(self).__name__
@@ -115,7 +121,33 @@ class AdaptiveConfig:
                f"direction must be 'forward' or 'backward', got {self.direction!r}")
         _check(self.normalization in ("group", "scale", "affine"), name,
                f"normalization must be 'group', 'scale' or 'affine', got {self.normalization!r}")
+        for field in ("move_floor", "angle_floor"):
+            value = getattr(self, field)
+            _check(value is None or (math.isfinite(value) and value >= 0), name,
+                   f"{field} must be None or >= 0 (m/s or rad/s of a state path), got {value!r}")
         _check(math.isfinite(self.clip) and self.clip > 0, name, f"clip must be > 0, got {self.clip!r}")
+
+
+# The labeler's defaults for a realized end-effector path (state input: metres, and radians from eef_euler), chosen
+# on the physical benchmark's tune split like AdaptiveConfig()'s (benchmarks/motion_physical/tune.py --signals
+# states --floors; docs/motion.md). A path is smooth where commands pulse (no gap tolerance) and its units are
+# physical, so the gates have speed floors: a window moves only at >= 6 cm/s of the hand (the guide's jitter
+# limit is about 1 cm per 0.2 s) and a rotation axis only at >= 0.2 rad/s (11.5 deg/s; the guide's rotation
+# needs about 5 deg/s held for 8-10 deg), whatever the dataset's range.
+STATE_CONFIG = AdaptiveConfig(move_threshold=0.1, angle_threshold=0.025, gap_s=0.0, move_floor=0.06, angle_floor=0.2)
+
+
+def default_config(signal: str = "actions", *, euler: bool = True) -> AdaptiveConfig:
+    """The adaptive labeler's defaults for its input: "actions" (scale-free, AdaptiveConfig()) or "states" (a path
+    in metres: `STATE_CONFIG`). Without eef_euler (euler=False) the rotation columns of a state signal are the
+    actions' own, in the dataset's units, so the rotation gate stays relative (AdaptiveConfig()'s)."""
+    if signal == "actions":
+        return AdaptiveConfig()
+    if signal != "states":
+        raise ValueError(f"signal must be 'actions' or 'states', got {signal!r}")
+    if euler:
+        return STATE_CONFIG
+    return replace(STATE_CONFIG, angle_threshold=AdaptiveConfig().angle_threshold, angle_floor=None)
 
 
 @dataclass(frozen=True)

@@ -59,8 +59,8 @@ def adaptive_reference(actions: np.ndarray, fps: float, q01, q99, config: Adapti
                 for g in range(4)]
 
     fast = [fired(t, w_fast, plan.gate2_fast, None) for t in range(steps)]
-    mid = [fired(t, w_mid, plan.gate2, [f32(0.0)] * 4) for t in range(steps)]
-    slow = [fired(t, w_slow, plan.gate2, plan.floor2) for t in range(steps)]
+    mid = [fired(t, w_mid, plan.gate2_mid, [f32(0.0)] * 4) for t in range(steps)]
+    slow = [fired(t, w_slow, plan.gate2_slow, plan.floor2) for t in range(steps)]
 
     def nearest(flags: list[list[bool]], s: int, g: int, w: int) -> int | None:
         """Start (forward) or end (backward) of the nearest window that fired and spans step s."""
