@@ -15,7 +15,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench  # noqa: E402
-from motionvla_jax.motion import AdaptiveConfig  # noqa: E402
+from motionvla_jax.motion import default_config  # noqa: E402
 from motionvla_jax.motion.plot import plot_episode  # noqa: E402
 
 EPISODES = (("phone", 0), ("keyboard", 1), ("contact", 2))
@@ -37,12 +37,11 @@ def main(argv=None) -> int:
     parser.add_argument("--seconds", type=float, default=12.0, help="plot the first N seconds of each episode")
     args = parser.parse_args(argv)
     sources = bench.load("test")
-    config = AdaptiveConfig()
     for name, ep in EPISODES:
         src = sources[name]
         n = int(args.seconds * src.fps)
-        states = bench.label_adaptive(src, "states", config)[ep][:n]
-        actions = bench.label_adaptive(src, "actions", config)[ep][:n]
+        states = bench.label_adaptive(src, "states", default_config("states", euler=src.eef_euler is not None))[ep][:n]
+        actions = bench.label_adaptive(src, "actions", default_config("actions"))[ep][:n]
         rel, _ = bench.tuned_fixed(src, "states")
         fixed = bench.label_fixed(src, "states", rel * bench.threshold_unit(src, "states"))[ep][:n]
         truth = src.truth[ep][:n]
