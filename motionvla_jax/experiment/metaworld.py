@@ -87,7 +87,7 @@ PRESETS: dict[str, ExperimentConfig] = {
     # CI: data for 2 tasks, a few steps of each stage, one evaluation episode; the whole report is written.
     "ci": ExperimentConfig(mode="ci", source_tasks=_SOURCES[:1], target_tasks=_TARGETS[:1], source_episodes=2,
                            target_episodes=2, heldout_episodes=1, stage1_steps=2, stage2_steps=2, eval_episodes=1,
-                           eval_max_steps=3, image_size=32, batch_size=4),
+                           eval_max_steps=3, image_size=32, batch_size=8),
     # The README's main job (`motionvla demo`): minutes on 2 cores.
     "quick": ExperimentConfig(mode="quick", source_tasks=_SOURCES[:3], target_tasks=_TARGETS[:2],
                               source_episodes=8, target_episodes=4, heldout_episodes=2, stage1_steps=40,
