@@ -84,15 +84,18 @@ def test_runtime_checks_name_the_field():
     with pytest.raises(TrainConfigError, match="mesh: data=2,fsdp=2,model=4 needs 16 devices, but 8"):
         validate_runtime(with_data.replace(mesh=MeshConfig.parse("data=2,fsdp=2,tensor=4")), num_devices=8,
                          process_count=1)
-    with pytest.raises(TrainConfigError, match="batch_size: the micro-batch of 6 rows is not divisible by the 4"):
+    with pytest.raises(TrainConfigError, match=r"batch_size: 6 is not divisible by the 4 batch shards"):
         validate_runtime(with_data.replace(batch_size=6, mesh=MeshConfig(data=1, fsdp=4, model=2)), num_devices=8,
                          process_count=1)
-    with pytest.raises(TrainConfigError, match="micro_batch_per_device: batch_size=8 is not a multiple of 3 x 8"):
-        validate_runtime(with_data.replace(micro_batch_per_device=3), num_devices=8, process_count=1)
+    # micro_batch_per_device is a cap: the fewest micro-batches that keep each shard under it.
+    assert with_data.replace(batch_size=48, micro_batch_per_device=4).grad_accum(8) == 2
+    assert with_data.replace(batch_size=40, micro_batch_per_device=2).grad_accum(8) == 5
+    assert with_data.replace(batch_size=8, micro_batch_per_device=3).grad_accum(8) == 1
     with pytest.raises(TrainConfigError, match="data.data_dir: is empty: pass --data-dir"):
         validate_runtime(base, num_devices=8, process_count=1)
     big = presets.get("0.5b-pretrain-oxe7")
     assert big.grad_accum(8) == 2048 // (16 * 8) and big.grad_accum(64) == 2
+    assert presets.get("0.5b-finetune-libero_spatial").grad_accum(64) == 1  # 8 rows per device: no accumulation
 
 
 def test_mesh_flag_parses_tensor_as_model_axis():

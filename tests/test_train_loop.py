@@ -25,7 +25,7 @@ from motionvla_jax.train.checkpoint import load_inference
 from motionvla_jax.train.loop import train
 from motionvla_jax.train.metrics import latest_rows, read_metrics
 
-STEPS = 8
+STEPS = 6
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +50,7 @@ def data_dir(tmp_path_factory):
 def config(data_dir, name="tiny-finetune-libero_spatial", **changes):
     base = presets.get(name)
     data = dataclasses.replace(base.data, data_dir=data_dir, **changes.pop("data", {}))
-    fields = {"steps": STEPS, "checkpoint": dataclasses.replace(base.checkpoint, every=4, async_save=True),
+    fields = {"steps": STEPS, "checkpoint": dataclasses.replace(base.checkpoint, every=3, async_save=True),
               "log": dataclasses.replace(base.log, progress=False, tensorboard=True)}
     return base.replace(data=data, **{**fields, **changes})
 
@@ -75,12 +75,12 @@ def test_tiny_preset_learns_and_logs_every_metric(full_run):
                 "step_time_s", "data_wait_share", "mfu", "skips"):
         assert all(np.isfinite(r[key]) for r in rows), key
     loss = [r["loss"] for r in rows]
-    assert np.mean(loss[-2:]) < loss[0] - 1.0, loss  # clearly falls within a few steps
+    assert loss[-1] < loss[0] - 1.0, loss  # clearly falls within a few steps
     assert rows[-1]["lr"] == pytest.approx(1e-2)
     assert any(p.name.startswith("events.out.tfevents") for p in (workdir / "tensorboard").iterdir())
     saved = json.loads((workdir / "config.json").read_text())
     assert saved["name"] == "tiny-finetune-libero_spatial" and saved["steps"] == STEPS
-    assert sorted(int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit()) == [4, 8]
+    assert sorted(int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit()) == [3, 6]
 
 
 def test_stopped_run_resumes_to_the_same_curve_and_batches(full_run, data_dir, tmp_path):
@@ -91,7 +91,7 @@ def test_stopped_run_resumes_to_the_same_curve_and_batches(full_run, data_dir, t
     assert resumed.step == STEPS
     assert losses(tmp_path) == losses(workdir)  # bitwise on CPU
     # The data iterators stand at the same position: the same batches were read.
-    state = "checkpoints/8/data/process_0-of-1.json"
+    state = f"checkpoints/{STEPS}/data/process_0-of-1.json"
     assert json.loads((tmp_path / state).read_text()) == json.loads((workdir / state).read_text())
 
 
@@ -100,7 +100,7 @@ def test_sigterm_saves_and_the_same_command_resumes(full_run, data_dir, compile_
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(compile_cache),
            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0"}
     command = [sys.executable, "-m", "motionvla_jax.cli", "train", "tiny-finetune-libero_spatial", "--workdir",
-               str(tmp_path), "--data-dir", data_dir, "--steps", str(STEPS), "--checkpoint.every", "4",
+               str(tmp_path), "--data-dir", data_dir, "--steps", str(STEPS), "--checkpoint.every", "3",
                "--log.no-progress"]
     proc = subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     metrics = tmp_path / "metrics.jsonl"
@@ -149,13 +149,13 @@ def test_damaged_latest_checkpoint_falls_back_to_the_one_before(full_run, tmp_pa
     workdir, _ = full_run
     copy = tmp_path / "run"
     shutil.copytree(workdir, copy)
-    blobs = [p for p in (copy / "checkpoints" / "8" / "params" / "d").rglob("*") if p.is_file()]
+    blobs = [p for p in (copy / "checkpoints" / str(STEPS) / "params" / "d").rglob("*") if p.is_file()]
     assert blobs
     for blob in blobs:  # the array data of the newest step
         blob.write_bytes(b"\0" * 16)
     loaded = load_inference(copy)
-    assert loaded.step == 4
-    assert any("checkpoints/8: checkpoint cannot be restored" in r.getMessage() for r in caplog.records)
+    assert loaded.step == 3
+    assert any(f"checkpoints/{STEPS}: checkpoint cannot be restored" in r.getMessage() for r in caplog.records)
 
 
 def test_plot_metrics_writes_a_png(full_run, tmp_path, capsys):

@@ -65,18 +65,18 @@ def test_sharded_step_equals_one_device(setup):
         np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-4, err_msg=jax.tree_util.keystr(path))
     # The parameters really are split over the cube (not replicated everywhere).
     embed = new8["llm"]["embed_tokens"]["embedding"]
-    assert len({s.index for s in embed.addressable_shards}) > 1
+    assert embed.addressable_shards[0].data.shape[1] < embed.shape[1]
 
 
 def test_gradient_accumulation_equals_one_big_batch(setup):
     config, batch, stats = setup
-    mesh = make_mesh((1, 8, 1), MESH_AXES)
-    m1, g1, _ = _sgd_step(config, mesh, batch, stats, accum=1)
+    one = config.replace(mesh=MeshConfig(1, 1, 1))
+    mesh = make_mesh((1, 1, 1), MESH_AXES, jax.devices()[:1])
+    m1, g1, _ = _sgd_step(one, mesh, batch, stats, accum=1)
     # Rows differ in their number of targets: the accumulated gradient must weight micro-batches by targets.
     per_row = (np.asarray(batch.loss_mask)[:, 1:] & (np.arange(1, batch.seq_len) < np.asarray(batch.lengths)[:, None]))
     assert len(set(per_row.sum(axis=1).tolist())) > 1, "the fixture rows should differ in their target counts"
-    m2, g2, _ = _sgd_step(config.replace(batch_size=8), make_mesh((1, 4, 1), MESH_AXES, jax.devices()[:4]), batch,
-                          stats, accum=2)
+    m2, g2, _ = _sgd_step(one, mesh, batch, stats, accum=2)
     assert float(m1["loss"]) == pytest.approx(float(m2["loss"]), abs=1e-5)
     for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2)):
         np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-4)

@@ -65,10 +65,7 @@ def aot_check(config: TrainConfig, num_devices: int) -> AotReport:
         raise TrainConfigError(f"--devices {num_devices}: this process has {len(available)} devices (the CLI sets "
                                f"the host device count before jax starts; call aot_check after doing the same)")
     sizes = config.mesh.resolve(num_devices)
-    accum = config.grad_accum(num_devices)
-    if (config.batch_size // accum) % (sizes[0] * sizes[1]):
-        raise TrainConfigError(f"batch_size: the micro-batch of {config.batch_size // accum} rows is not divisible "
-                               f"by the {sizes[0] * sizes[1]} batch shards of mesh data={sizes[0]},fsdp={sizes[1]}")
+    accum = config.grad_accum(sizes[0] * sizes[1])
     mesh = make_mesh(sizes, MESH_AXES, available[:num_devices])
     start = time.perf_counter()
     trainer = Trainer(config, mesh, num_datasets=len(config.data.datasets))

@@ -113,7 +113,7 @@ class InferenceCheckpoint:
     path: str
 
 
-def _locate(path: str | os.PathLike, step: int | None) -> tuple[Path, int | None]:
+def locate(path: str | os.PathLike, step: int | None) -> tuple[Path, int | None]:
     """``(workdir, step)`` from a workdir, its ``checkpoints`` directory or one step directory."""
     path = Path(path)
     if not path.exists():
@@ -128,43 +128,47 @@ def _locate(path: str | os.PathLike, step: int | None) -> tuple[Path, int | None
                           f"{PARAMS}/ inside)")
 
 
-def read_assets(path: str | os.PathLike, step: int | None = None) -> tuple[int, dict]:
-    """``(step, assets)`` of a checkpoint without touching its arrays."""
-    workdir, step = _locate(path, step)
+def load_inference(path: str | os.PathLike, *, step: int | None = None, mesh=None) -> InferenceCheckpoint:
+    """The trained model of a workdir (newest usable step) or a step directory, with its config and statistics.
+
+    Only the ``params`` and ``assets`` items are read. Without ``mesh`` the params land on the default device. A
+    newest step that cannot be read is logged and the one before it is used (unless a step was named).
+    """
+    workdir, step = locate(path, step)
     with manager(workdir, read_only=True) as mgr:
         steps = sorted(mgr.all_steps(), reverse=True) if step is None else [step]
+        if not steps:
+            raise CheckpointError(f"{checkpoint_dir(workdir)}: no checkpoint")
+        errors = []
         for candidate in steps:
             try:
-                return candidate, mgr.restore(candidate, args=ocp.args.Composite(
-                    **{ASSETS: ocp.args.JsonRestore()}))[ASSETS]
-            except Exception as err:  # a damaged step: try the one before
-                logger.error("%s/%s: assets cannot be read (%s); trying an older checkpoint",
-                             checkpoint_dir(workdir), candidate, type(err).__name__)
-    raise CheckpointError(f"{checkpoint_dir(workdir)}: no readable checkpoint")
+                assets = mgr.restore(candidate, args=ocp.args.Composite(**{ASSETS: ocp.args.JsonRestore()}))[ASSETS]
+                config = TrainConfig.from_dict(assets["config"],
+                                               source=f"{checkpoint_dir(workdir)}/{candidate}/{ASSETS}")
+                graphdef, state, target = _inference_target(config, mesh)
+                restored = mgr.restore(candidate, args=ocp.args.Composite(**{PARAMS: ocp.args.StandardRestore(target)}))
+            except Exception as err:  # orbax/tensorstore raise many types for damaged files; report and fall back
+                message = f"{checkpoint_dir(workdir)}/{candidate}: checkpoint cannot be restored " \
+                          f"({type(err).__name__}: {str(err).splitlines()[0][:300] if str(err) else ''})"
+                logger.error("%s; trying an older one", message)
+                errors.append(message)
+                continue
+            nnx.replace_by_pure_dict(state, restored[PARAMS])
+            return InferenceCheckpoint(config=config, model=nnx.merge(graphdef, state),
+                                       statistics=dict(assets["dataset_statistics"]),
+                                       tokenizer=dict(assets.get("tokenizer", {})), step=int(candidate),
+                                       path=str(checkpoint_dir(workdir) / str(candidate)))
+    raise CheckpointError("no checkpoint could be restored: " + "; ".join(errors))
 
 
-def load_inference(path: str | os.PathLike, *, step: int | None = None, mesh=None) -> InferenceCheckpoint:
-    """The trained model of a workdir (latest step) or a step directory, with its config and statistics.
-
-    Only the ``params`` and ``assets`` items are read. Without ``mesh`` the params land on the default device.
-    """
-    workdir, step = _locate(path, step)
-    step, assets = read_assets(workdir, step)
-    config = TrainConfig.from_dict(assets["config"], source=f"{checkpoint_dir(workdir)}/{step}/{ASSETS}")
+def _inference_target(config: TrainConfig, mesh):
+    """``(graphdef, abstract state, restore target)`` of the config's model, on one device or sharded on ``mesh``."""
     abstract = nnx.eval_shape(lambda: VLA(config.model, rngs=nnx.Rngs(0)))
     graphdef, state = nnx.split(abstract)
+    pure = nnx.to_pure_dict(state)
     if mesh is None:
         device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-        target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device),
-                              nnx.to_pure_dict(state))
-    else:
-        from motionvla_jax.train.state import abstract_tree, pure_shardings
+        return graphdef, state, jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), pure)
+    from motionvla_jax.train.state import abstract_tree, pure_shardings
 
-        target = abstract_tree(nnx.to_pure_dict(state), pure_shardings(state, mesh))
-    with manager(workdir, read_only=True) as mgr:
-        step, restored = restore(mgr, params_target=target, state_target=None, step=step)
-    nnx.replace_by_pure_dict(state, restored[PARAMS])
-    model = nnx.merge(graphdef, state)
-    return InferenceCheckpoint(config=config, model=model, statistics=dict(assets["dataset_statistics"]),
-                               tokenizer=dict(assets.get("tokenizer", {})), step=int(step),
-                               path=str(checkpoint_dir(workdir) / str(step)))
+    return graphdef, state, abstract_tree(pure, pure_shardings(state, mesh))

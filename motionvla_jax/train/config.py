@@ -196,7 +196,7 @@ class InitConfig:
 class TrainConfig:
     """A whole training run. ``batch_size`` is global; each process reads ``batch_size / process_count`` rows
     (so ``data.batch_size`` is set from it at run time). With ``micro_batch_per_device`` a step accumulates
-    gradients over ``batch_size / (micro_batch_per_device * devices)`` micro-batches, which is how the paper's
+    gradients over as many micro-batches as keep each batch shard at most that many rows, which is how the paper's
     batch of 2048 fits any device count; the result equals one big batch."""
 
     name: str
@@ -204,6 +204,7 @@ class TrainConfig:
     data: PipelineConfig
     steps: int
     batch_size: int
+    # At most this many rows per device (batch shard) per micro-batch; more rows are accumulated over micro-batches.
     micro_batch_per_device: int | None = None
     # Logits are computed only at up to this many target positions per row (the vocabulary has 151,936 ids);
     # a row with more targets stops the run with a clear message. None = every position (slow, memory-hungry).
@@ -268,15 +269,19 @@ class TrainConfig:
     def resolved_mesh(self, num_devices: int) -> tuple[int, int, int]:
         return self.mesh.resolve(num_devices)
 
-    def grad_accum(self, num_devices: int) -> int:
-        """Micro-batches per step on ``num_devices`` devices (1 without ``micro_batch_per_device``)."""
-        if self.micro_batch_per_device is None:
+    def grad_accum(self, batch_shards: int) -> int:
+        """Micro-batches per step when the batch is split ``batch_shards`` ways (mesh ``data x fsdp``): the fewest
+        that keep every shard at most ``micro_batch_per_device`` rows per micro-batch (1 without it)."""
+        if self.batch_size % batch_shards:
+            _fail("batch_size", f"{self.batch_size} is not divisible by the {batch_shards} batch shards of the mesh "
+                                f"(data x fsdp)")
+        per_shard = self.batch_size // batch_shards
+        if self.micro_batch_per_device is None or per_shard <= self.micro_batch_per_device:
             return 1
-        micro = self.micro_batch_per_device * num_devices
-        if self.batch_size % micro:
-            _fail("micro_batch_per_device", f"batch_size={self.batch_size} is not a multiple of "
-                                            f"{self.micro_batch_per_device} x {num_devices} devices = {micro}")
-        return self.batch_size // micro
+        accum = -(-per_shard // self.micro_batch_per_device)
+        while per_shard % accum:
+            accum += 1
+        return accum
 
 
 def validate_runtime(config: TrainConfig, *, num_devices: int, process_count: int) -> tuple[int, int, int]:
@@ -284,11 +289,7 @@ def validate_runtime(config: TrainConfig, *, num_devices: int, process_count: in
     data, fsdp, model = config.resolved_mesh(num_devices)
     if config.batch_size % process_count:
         _fail("batch_size", f"{config.batch_size} is not divisible by the {process_count} processes")
-    accum = config.grad_accum(num_devices)
-    shards = data * fsdp
-    if (config.batch_size // accum) % shards:
-        _fail("batch_size", f"the micro-batch of {config.batch_size // accum} rows is not divisible by the "
-                            f"{shards} batch shards of mesh data={data},fsdp={fsdp}")
+    config.grad_accum(data * fsdp)
     if not config.data.data_dir:
         _fail("data.data_dir", "is empty: pass --data-dir DIR (the tfds layout DIR/NAME/VERSION)")
     return data, fsdp, model

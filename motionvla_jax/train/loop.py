@@ -157,7 +157,7 @@ def _load_hf(config, parts, trainable, rest, shardings):
 def _load_checkpoint_params(config, parts, shardings):
     """Params of another run (stage 1 for stage 2): every parameter must match this model's shapes."""
     source = Path(config.init.checkpoint)
-    workdir, step = ckpt._locate(source, None)
+    workdir, step = ckpt.locate(source, None)
     full_target = _merge_dicts(st.abstract_tree(nnx.to_pure_dict(parts.trainable), shardings[0]),
                                st.abstract_tree(nnx.to_pure_dict(parts.rest), shardings[1]))
     with ckpt.manager(workdir, read_only=True) as mgr:
@@ -191,7 +191,7 @@ class Trainer:
         self.tx = st.optimizer(config)
         self.opt_shardings = st.opt_state_shardings(self.tx, self.abstract[0], self.shardings[0], mesh)
         self.replicated = NamedSharding(mesh, PartitionSpec())
-        self.accum = config.grad_accum(mesh.devices.size)
+        self.accum = config.grad_accum(mesh.shape['data'] * mesh.shape['fsdp'])
         self.num_datasets = num_datasets
         self.table = None  # per-dataset de-normalization arrays; set_statistics fills it
         from motionvla_jax.data.sharding import batch_spec

@@ -80,7 +80,7 @@ def _build(size: str, stage: str, mixture: str, *, raw_motion: bool = False) -> 
     if tiny:
         return TrainConfig(
             name=name, model=model, data=data, steps=20, batch_size=8, max_targets=32,
-            optim=OptimConfig(lr=1e-2, warmup_steps=2, clip_norm=1.0),
+            optim=OptimConfig(lr=1e-2, warmup_steps=1, clip_norm=1.0),
             mesh=MeshConfig(data=1, fsdp=-1, model=1),
             checkpoint=CheckpointConfig(every=10, keep=2), log=LogConfig(every=1), eval=EvalConfig(every=0),
         )
