@@ -162,6 +162,14 @@ def test_action_only_and_pretrain_checkpoints(model):
     assert action_only.prompt_ids("open the drawer")[-3:].tolist() == action_only.builder.headers["assistant"].tolist()
     with pytest.raises(PolicyInputError, match="does not condition on motion"):
         action_only.infer(_image(1), "open the drawer", motion="stop")
+    pretrain = Policy(model, data_config("pretrain"), STATS)  # stage 1: motion text only
+    result = pretrain.infer(_image(1), "open the drawer")
+    assert result.action is None and result.action_ids is None and result.motion in set(motion_texts())
+    assert pretrain.metadata["generates_actions"] is False
+    from motionvla_jax.policy.server import PolicyServer
+
+    with pytest.raises(PolicyInputError, match="predicts no actions"):
+        PolicyServer(pretrain)
 
 
 def test_metadata_crop_and_input_errors(model, policy):
