@@ -45,9 +45,14 @@ class Reference:
         self.source = StandardSource(name, data_dir, "train")
         self.fps = registry.get(name).fps
         episodes = [self.source[e] for e in range(len(self.source))]
-        signals = [motion.from_states(ep.states) if ep.states is not None else ep.actions for ep in episodes]
+        # The registry says which signal each dataset is labelled from: its realized path (with the physical-unit
+        # state defaults) or, like Bridge, its actions.
+        on_path = registry.get(name).motion_signal == "states" and episodes[0].states is not None
+        signals = [motion.state_signal(ep.states[:, :3], ep.actions, ep.states[:, 3:6]) if on_path else ep.actions
+                   for ep in episodes]
+        self.config = motion.default_config("states" if on_path else "actions")
         self.q01, self.q99 = np.quantile(np.concatenate(signals).astype(np.float64), [0.01, 0.99], axis=0)
-        self.codes = [motion.label(s, self.fps, self.q01, self.q99) for s in signals]
+        self.codes = [motion.label(s, self.fps, self.q01, self.q99, config=self.config) for s in signals]
         self.episodes = episodes
         self.stats = dataset_statistics(name, data_dir)["action"]
 

@@ -77,6 +77,10 @@ def episode_motion_codes(episode: StandardEpisode, plan: DatasetPlan, config: Pi
     """int8 [T, 6] motion codes of one standardized episode: the dataset's labeler run on the whole episode."""
     labeler = plan.labeler if plan.labeler is not None else config.labeler_for(plan.name)
     settings = labeler.fixed_config(plan.motion_q01, plan.motion_q99) if labeler.method == "fixed" else labeler.config
+    on_path = plan.motion_signal == "states" and episode.states is not None
+    if labeler.method == "adaptive" and settings is None:
+        # Physical-unit speed floors only where the signal really is the path in metres, never on actions.
+        settings = motion.default_config("states" if on_path else "actions")
     return motion.label(motion_signal(episode, plan.motion_signal), plan.fps, plan.motion_q01, plan.motion_q99,
                         method=labeler.method, config=settings, source=plan.name,
                         episode=_int_or_none(episode.episode))

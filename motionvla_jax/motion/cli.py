@@ -101,6 +101,19 @@ def plot_target(out: str, episode: int) -> "Path":
     return path
 
 
+def _adaptive_config(args):
+    """The adaptive labeler's defaults for the input signal: the physical-unit state preset for an eef path."""
+    from motionvla_jax.motion.config import default_config
+
+    if getattr(args, "signal", "actions") != "states":
+        return default_config("actions")
+    import numpy as np
+
+    with np.load(args.input) as data:  # keys only; the arrays were read and checked by load_episode_file
+        euler = "eef_euler" in data.files
+    return default_config("states", euler=euler)
+
+
 def _fixed_config(threshold):
     from motionvla_jax.motion.config import FixedConfig
 
@@ -126,7 +139,7 @@ def _label(args) -> int:
     from motionvla_jax.motion.episodes import label_file, write_labels
 
     episodes, fps, q01, q99 = _inputs(args)
-    config = _fixed_config(args.threshold) if args.method == "fixed" else None
+    config = _fixed_config(args.threshold) if args.method == "fixed" else _adaptive_config(args)
     if args.method == "adaptive" and args.threshold is not None:
         raise ValueError("--threshold is the fixed method's threshold; use it with --method fixed")
     codes = label_file(episodes, fps, q01, q99, method=args.method, config=config)
@@ -136,12 +149,12 @@ def _label(args) -> int:
     return 0
 
 
-def _plot_one(episodes, i: int, fps: float, q01, q99, threshold, out):
+def _plot_one(episodes, i: int, fps: float, q01, q99, threshold, out, config=None):
     from motionvla_jax.motion.labeler import label
     from motionvla_jax.motion.plot import plot_episode
 
     actions = episodes.episode(i)
-    adaptive = label(actions, fps, q01, q99, source=episodes.source, episode=i)
+    adaptive = label(actions, fps, q01, q99, config=config, source=episodes.source, episode=i)
     fixed_cfg = _fixed_config(threshold)
     fixed = label(actions, fps, method="fixed", config=fixed_cfg, source=episodes.source, episode=i)
     title = f"{episodes.source}, episode {i}, {len(actions)} steps at {fps:g} Hz"
@@ -156,7 +169,8 @@ def _plot(args) -> int:
 
     episodes, fps, q01, q99 = _inputs(args)
     episodes.episode(args.episode)  # a missing episode is refused before anything is computed
-    written = _plot_one(episodes, args.episode, fps, q01, q99, args.threshold, plot_target(args.out, args.episode))
+    written = _plot_one(episodes, args.episode, fps, q01, q99, args.threshold, plot_target(args.out, args.episode),
+                        _adaptive_config(args))
     print(f"wrote {written}", file=sys.stderr)
     return 0
 
