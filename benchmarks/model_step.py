@@ -8,7 +8,11 @@ a matmul peak measured here, and (2) greedy decode tokens/s of ``models.generate
 
 The PyTorch baseline runs at its best thread count (1 and the default are both tried unless --threads 1).
 ``--threads 1`` pins the whole process (both frameworks) to one core: the steadiest comparison on a
-shared machine. Both sides do the same work: forward, mean cross-entropy over the same targets
+shared machine. The JAX step is timed in three forms in the same run, interleaved run by run so a change in the
+machine's load hits all of them alike: the model as shipped (scanned layers, kernel gradients as plain GEMMs on
+CPU), the same with the layers unrolled (``scan_layers=False``), and the scanned model with the kernel gradients
+left to XLA's default (``jnp.dot`` in ``Linear``: the state before that change). ``--profile DIR`` also writes a
+``jax.profiler`` trace of the shipped step and prints its 25 most expensive XLA ops. Both sides do the same work: forward, mean cross-entropy over the same targets
 in float32, backward to every parameter, no optimizer; one warm-up run, then the median of ``--repeats``.
 """
 
@@ -52,6 +56,59 @@ def _timed_torch_best(fn, repeats: int, label: str, default_threads_allowed: boo
     return results[best], best
 
 
+def _timed_interleaved(fns: dict, repeats: int, label: str) -> dict[str, float]:
+    """Median seconds of each ``fns[name]()``, one warm-up each, then ``repeats`` rounds running every one once."""
+    for name, fn in fns.items():
+        start = time.perf_counter()
+        fn()
+        print(f"  {label} [{name}]: warm-up/compile {time.perf_counter() - start:.1f}s", file=sys.stderr)
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for i in range(repeats):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - t0)
+        print(f"  {label}: round {i + 1}/{repeats} " + ", ".join(f"{n} {t[-1]:.3f}s" for n, t in times.items()),
+              file=sys.stderr)
+    return {name: statistics.median(t) for name, t in times.items()}
+
+
+def describe_op(hlo_text: str, name: str) -> str:
+    """Shape, opcode, dot dimensions and the JAX op it came from, for the instruction ``name`` of optimized HLO."""
+    import re
+
+    m = re.search(r"%" + re.escape(name) + r" = (\S+) (\w[\w-]*)\(([^\n]*)", hlo_text)
+    if m is None:
+        return ""
+    shape, opcode, rest = m.groups()
+    dims = " ".join(re.findall(r"(?:lhs|rhs)_contracting_dims=\{[\d,]*\}", rest))
+    origin = re.search(r'op_name="([^"]*)"', rest)
+    where = "/".join(origin.group(1).split("/")[-3:]) if origin else ""
+    return f"{opcode} {shape} {dims} [{where}]".replace("  ", " ")
+
+
+def top_xla_ops(trace_dir: str, steps: int, top: int = 25) -> list[tuple[float, int, str]]:
+    """(ms per step, calls per step, op name) of the XLA thunks in a ``jax.profiler`` trace, most expensive first."""
+    import collections
+    import glob
+
+    import jax
+
+    (path,) = glob.glob(os.path.join(trace_dir, "**", "*.xplane.pb"), recursive=True)[-1:]
+    total: collections.Counter = collections.Counter()
+    calls: collections.Counter = collections.Counter()
+    for plane in jax.profiler.ProfileData.from_file(path).planes:
+        for line in plane.lines:
+            if not line.name.startswith("tf_XLA"):
+                continue
+            for event in line.events:
+                if event.name.startswith(("ThunkExecutor", "while")):  # containers: their body ops are counted
+                    continue
+                total[event.name] += event.duration_ns
+                calls[event.name] += 1
+    return [(ns / 1e6 / steps, calls[name] // steps, name) for name, ns in total.most_common(top)]
+
+
 def matmul_peak_flops(size: int = 2048, repeats: int = 5) -> float:
     import jax
     import jax.numpy as jnp
@@ -91,6 +148,7 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--prompt", type=int, default=32)
     parser.add_argument("--new-tokens", type=int, default=64)
+    parser.add_argument("--profile", default="", help="directory for a jax.profiler trace of the shipped step")
     parser.add_argument(
         "--threads", type=int, default=0,
         help="1: both frameworks single-threaded (steadier on a shared machine); 0: each framework's default",
@@ -121,6 +179,7 @@ def main(argv=None) -> int:
         torch.set_num_threads(1)
 
     from motionvla_jax.convert import qwen2 as cq
+    from motionvla_jax.models import layers as model_layers
     from motionvla_jax.models.generate import generate
     from motionvla_jax.models.qwen2 import positions_from_valid
 
@@ -149,14 +208,33 @@ def main(argv=None) -> int:
         hidden, _ = m(m.embed(inputs), positions_from_valid(valid), valid)
         return optax.softmax_cross_entropy_with_integer_labels(m.logits(hidden), targets).mean()
 
-    graphdef, params = nnx.split(model)
+    def compiled_step(variant_model, *, plain_kernel_grad=False):
+        graphdef, params = nnx.split(variant_model)
 
-    @jax.jit
-    def jax_step(params):
-        return jax.value_and_grad(lambda p: loss_fn(nnx.merge(graphdef, p)))(params)
+        def step(params):
+            return jax.value_and_grad(lambda p: loss_fn(nnx.merge(graphdef, p)))(params)
 
-    def run_jax():
-        jax.block_until_ready(jax_step(params))
+        shipped = model_layers.linear_apply
+        if plain_kernel_grad:  # trace with XLA's default kernel gradient: Linear as it was before
+            model_layers.linear_apply = jnp.dot
+        try:
+            compiled = jax.jit(step).lower(params).compile()
+        finally:
+            model_layers.linear_apply = shipped
+        def run():
+            jax.block_until_ready(compiled(params))
+
+        run.hlo_text = compiled.as_text()
+        return run
+
+    unrolled = nnx.merge(*nnx.split(model))
+    unrolled.cfg = cfg.replace(scan_layers=False)
+    jax_variants = {
+        "shipped": compiled_step(model),
+        "unrolled": compiled_step(unrolled),
+        "plain kernel grad": compiled_step(model, plain_kernel_grad=True),
+    }
+    run_jax = jax_variants["shipped"]
 
     t_ids, t_targets = torch.from_numpy(tokens[:, :-1].astype(np.int64)), torch.from_numpy(tokens[:, 1:].astype(np.int64))
     hf_model.train()
@@ -170,12 +248,28 @@ def main(argv=None) -> int:
     print("[1/3] matmul peak", file=sys.stderr)
     peak = matmul_peak_flops()
     print("[2/3] forward+backward", file=sys.stderr)
-    jax_s = _timed(run_jax, args.repeats, "jax train step")
-    torch_s, torch_threads = _timed_torch_best(run_torch, args.repeats, "torch train step", args.threads == 0)
+    if args.threads == 0:
+        torch_s, torch_threads = _timed_torch_best(run_torch, args.repeats, "torch train step", True)
+        jax_times = _timed_interleaved(jax_variants, args.repeats, "jax train step")
+    else:  # one thread each: torch interleaved with the JAX forms, so load changes hit all alike
+        jax_times = _timed_interleaved({**jax_variants, "torch": run_torch}, args.repeats, "train step")
+        torch_s, torch_threads = jax_times.pop("torch"), 1
+    jax_s = jax_times["shipped"]
     n_tokens = args.batch * args.seq
     flops = train_flops_per_step(cfg, args.batch, args.seq)
     print(f"train step  jax {n_tokens / jax_s:10.1f} tok/s | torch {n_tokens / torch_s:10.1f} tok/s "
           f"({torch_threads} threads) | ratio {torch_s / jax_s:.2f}x (goal >= 1.0x)")
+    for name, seconds in jax_times.items():
+        print(f"  jax {name:18s} {seconds:7.3f} s/step = {n_tokens / seconds:8.1f} tok/s, "
+              f"{torch_s / seconds:.2f}x torch, {jax_s / seconds:.2f}x shipped")
+    if args.profile:
+        steps = 2
+        with jax.profiler.trace(args.profile):
+            for _ in range(steps):
+                run_jax()
+        print(f"top XLA ops of the shipped step (ms per step, calls per step), trace in {args.profile}:")
+        for ms, calls, name in top_xla_ops(args.profile, steps):
+            print(f"  {ms:9.2f} ms  x{calls:<4d} {name:28s} {describe_op(run_jax.hlo_text, name)}")
     print(f"train FLOP/s jax {flops / jax_s / 1e9:.1f} GFLOP/s of matmul peak {peak / 1e9:.1f} GFLOP/s = "
           f"{100 * flops / jax_s / peak:.1f}% (goal >= 50%); torch {100 * flops / torch_s / peak:.1f}%")
 

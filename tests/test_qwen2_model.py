@@ -227,7 +227,8 @@ def test_scanned_stack_equals_the_unrolled_layers_in_loss_grads_and_cache():
 
     value_and_grad = nnx.jit(nnx.value_and_grad(loss))
     base_loss, base_grads = value_and_grad(_unrolled(model))
-    for remat in ("none", "full", "dots"):
+    # remat in the scanned body (test_remat_keeps_loss_and_grads covers each policy against none)
+    for remat in ("dots",):
         scanned = _unrolled(model)
         scanned.cfg = cfg.replace(remat=remat)
         got_loss, got_grads = value_and_grad(scanned)
@@ -275,3 +276,18 @@ def test_trace_of_the_scanned_stack_does_not_grow_with_depth():
 
     assert trace_size(2, True) == trace_size(6, True)  # one traced body whatever the depth
     assert trace_size(6, False) > 1.5 * trace_size(2, False)  # the unrolled baseline grows with it
+
+
+def test_linear_kernel_gradient_as_plain_gemm_equals_autodiff_of_a_dot():
+    from motionvla_jax.models.layers import linear_apply
+
+    x = jax.random.normal(jax.random.key(0), (2, 5, 16))
+    w = jax.random.normal(jax.random.key(1), (16, 8))
+    plain = jax.jit(jax.value_and_grad(lambda x, w: jnp.sum(jnp.sin(jnp.dot(x, w))), argnums=(0, 1)))(x, w)
+    def f(x, w):
+        return jnp.sum(jnp.sin(linear_apply(x, w)))
+
+    for loss in (f, jax.checkpoint(f, policy=jax.checkpoint_policies.dots_with_no_batch_dims_saveable)):
+        ours = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))(x, w)
+        for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(ours), strict=True):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-6)

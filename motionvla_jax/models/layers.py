@@ -27,6 +27,40 @@ def make_param(
     return nnx.Param(init(key, tuple(shape), dtype), out_sharding=tuple(axes), eager_sharding=False)
 
 
+@jax.custom_vjp
+def _kernel_grad_as_plain_gemm(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """Zeros shaped like ``x @ kernel`` whose gradient with respect to ``kernel`` is ``x^T @ g``, computed as a
+    plain row-major GEMM over a materialized ``x^T`` (see ``Linear``); its gradient with respect to ``x`` is zero."""
+    return jnp.zeros((*x.shape[:-1], kernel.shape[-1]), x.dtype)
+
+
+def _kernel_grad_fwd(x, kernel):
+    return _kernel_grad_as_plain_gemm(x, kernel), (x, kernel)
+
+
+def _kernel_grad_bwd(residuals, g):
+    x, kernel = residuals
+    # The barrier keeps XLA from folding the transpose back into the dot's dimension numbers: the dot is then
+    # [in, tokens] @ [tokens, out], which the XLA CPU backend hands to YNNPACK instead of an Eigen dot over a
+    # column-major operand (plus a transposed copy of g) -- see docs/models.md, "Speed".
+    xt = jax.lax.optimization_barrier(x.reshape(-1, x.shape[-1]).T)
+    grad = jnp.dot(xt, g.reshape(-1, g.shape[-1]), preferred_element_type=jnp.float32)
+    return jnp.zeros_like(x), grad.astype(kernel.dtype)
+
+
+_kernel_grad_as_plain_gemm.defvjp(_kernel_grad_fwd, _kernel_grad_bwd)
+
+
+def linear_apply(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """``x @ kernel`` with the same value and gradients as ``jnp.dot``; on the XLA CPU backend the kernel gradient
+    runs as a plain GEMM (measured 18% of the Qwen2 train step on CPU). Elsewhere (GPU/TPU, whose GEMMs take
+    transposed operands natively) it is ``jnp.dot`` itself. The forward dot stays a ``dot_general``, so remat
+    policies that save dots see it as before."""
+    if jax.default_backend() != "cpu":
+        return jnp.dot(x, kernel)
+    return jnp.dot(x, jax.lax.stop_gradient(kernel)) + _kernel_grad_as_plain_gemm(x, kernel)
+
+
 class Linear(nnx.Module):
     """``y = x @ kernel + bias`` with kernel ``[in, out]`` named ``axes``; computes in ``dtype``."""
 
@@ -52,7 +86,7 @@ class Linear(nnx.Module):
         )
 
     def __call__(self, x: jax.Array) -> jax.Array:
-        y = jnp.dot(x.astype(self.dtype), self.kernel[...].astype(self.dtype))
+        y = linear_apply(x.astype(self.dtype), self.kernel[...].astype(self.dtype))
         if self.bias is not None:
             y = y + self.bias[...].astype(self.dtype)
         return y
