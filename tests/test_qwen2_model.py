@@ -31,9 +31,13 @@ def test_preset_param_count_matches_published(name):
     assert count_params(QWEN_PRESETS[name]) == PUBLISHED_PARAMS[name]
 
 
-def test_count_by_layers_equals_a_full_abstract_build():
-    for cfg in (QWEN_PRESETS["tiny"], QwenConfig.preset("tiny", layers=5, tie_embeddings=False)):
-        assert count_params(cfg) == count_params_exact(cfg)
+def test_param_count_is_linear_in_depth_and_counts_an_untied_head():
+    tiny = QWEN_PRESETS["tiny"]
+    per_layer = count_params(tiny.replace(layers=2)) - count_params(tiny.replace(layers=1))
+    assert count_params(tiny.replace(layers=5)) == count_params(tiny.replace(layers=1)) + 4 * per_layer
+    assert per_layer == 2 * 64 + 64 * (64 + 32 + 32) + (64 + 32 + 32) + 64 * 64 + 3 * 64 * 128  # norms, qkv+bias, o, mlp
+    untied = count_params_exact(tiny.replace(tie_embeddings=False))
+    assert untied == count_params(tiny) + tiny.vocab * tiny.hidden
 
 
 def test_presets_hold_the_published_shapes():

@@ -307,11 +307,6 @@ def count_params_exact(cfg: QwenConfig) -> int:
 
 
 def count_params(cfg: QwenConfig) -> int:
-    """Number of parameters of ``Qwen2(cfg)`` from abstract builds of its 1- and 2-layer versions.
-
-    The layers are identical, so the count is linear in ``layers``. This avoids tracing the full stack:
-    abstract init time grows quadratically with the number of parameters in this flax/jax version
-    (about 16 s for the 3B preset against 0.3 s here).
-    """
-    one, two = (count_params_exact(cfg.replace(layers=n)) for n in (1, 2))
-    return one + (cfg.layers - 1) * (two - one)
+    """Number of parameters of ``Qwen2(cfg)``. The stacked layers are built once under ``nnx.vmap``, so the
+    abstract build takes well under a second even for the 3B preset (it took ~16 s with one module per layer)."""
+    return count_params_exact(cfg)
