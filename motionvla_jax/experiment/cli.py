@@ -33,6 +33,7 @@ def register_demo(subparsers) -> None:
 def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output directory (reused: a rerun resumes)")
     parser.add_argument("--steps", type=int, help="override the stage-2 steps (and stage-1 steps) of the mode")
+    parser.add_argument("--stage1-steps", type=int, help="override the stage-1 steps only (after --steps)")
     parser.add_argument("--eval-episodes", type=int, help="override the closed-loop initial states per task")
     parser.add_argument("--arms", help="comma-separated arms to run (default: the mode's; action_only is required)")
     parser.add_argument("--no-server", action="store_true", help="evaluate every arm in process (no websocket arm)")
@@ -46,6 +47,8 @@ def run(args: argparse.Namespace) -> int:
     config = metaworld.preset(args.mode)
     if args.steps:
         config = config.replace(stage1_steps=args.steps, stage2_steps=args.steps)
+    if args.stage1_steps:
+        config = config.replace(stage1_steps=args.stage1_steps)
     if args.eval_episodes:
         config = config.replace(eval_episodes=args.eval_episodes)
     if args.arms:
