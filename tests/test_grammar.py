@@ -74,20 +74,20 @@ def model():
     return random_module(lambda: Qwen2(cfg, rngs=nnx.Rngs(0)), seed=3)
 
 
-def _toy_fsm():
-    """0 -(10|11|12)-> 1 -(20|21)-> 2 -(30..39)-> 3 (final); 0 -(13)-> 2: paths of length 2 or 3."""
+def _toy_fsm(with_13=True):
+    """0 -(10|11|12)-> 1 -(20)-> 4 -(21)-> 2 -(30..39)-> 3 (final); 0 -(13)-> 2. States 1 and 4 are a forced
+    chain of length 2 (fed in one call when every live row is at its start)."""
     vocab = np.array([10, 11, 12, 13, 20, 21] + list(range(30, 40)), np.int32)
     col = {int(t): j for j, t in enumerate(vocab)}
-    allowed = np.zeros((4, len(vocab)), bool)
-    nxt = np.full((4, len(vocab)), 3, np.int32)
-    for token, target in [(10, 1), (11, 1), (12, 1), (13, 2)]:
-        allowed[0, col[token]], nxt[0, col[token]] = True, target
-    for token in (20, 21):
-        allowed[1, col[token]], nxt[1, col[token]] = True, 2
+    allowed = np.zeros((5, len(vocab)), bool)
+    nxt = np.full((5, len(vocab)), 3, np.int32)
+    for state, token, target in [(0, 10, 1), (0, 11, 1), (0, 12, 1), (0, 13, 2), (1, 20, 4), (4, 21, 2)]:
+        if (state, token) != (0, 13) or with_13:
+            allowed[state, col[token]], nxt[state, col[token]] = True, target
     for token in range(30, 40):
         allowed[2, col[token]], nxt[2, col[token]] = True, 3
     allowed[3, 0] = True
-    final = np.array([False, False, False, True])
+    final = np.array([False, False, False, True, False])
     return vocab, allowed, nxt, final
 
 
@@ -107,36 +107,47 @@ def _last_logits(model, seq, n):
 
 
 def _reference(model, embeds, valid, tables, start, width=16):
-    """Per row: uncached full forward each step, argmax over the state's allowed ids, walk the table."""
+    """Per row: uncached full forward each step, argmax over the state's allowed ids, walk the table.
+    Returns (ids per row, full logits per row and step)."""
     vocab, allowed, nxt, final = tables
-    out = []
+    out, all_logits = [], []
     for b in range(embeds.shape[0]):
         n = int(valid[b].sum())
-        seq, state, ids = jnp.zeros((width, embeds.shape[2])).at[:n].set(embeds[b, :n]), int(start[b]), []
+        seq = jnp.zeros((width, embeds.shape[2])).at[:n].set(embeds[b, :n])
+        state, ids, row_logits = int(start[b]), [], []
         while not final[state]:
             logits = np.asarray(_last_logits(model, seq, n))
+            row_logits.append(logits)
             j = int(np.argmax(np.where(allowed[state], logits[vocab], -np.inf)))
             ids.append(int(vocab[j]))
             state = int(nxt[state, j])
             seq = seq.at[n].set(model.embed(jnp.asarray([[vocab[j]]]))[0, 0])
             n += 1
         out.append(ids)
-    return out
+        all_logits.append(np.stack(row_logits))
+    return out, all_logits
 
 
-def test_fsm_decoding_equals_the_per_step_reference(model):
+@pytest.mark.parametrize("with_13", [True, False])
+def test_fsm_decoding_equals_the_per_step_reference(model, with_13):
+    """Tokens and logits equal a plain per-step reference; without id 13 every row that starts at state 0 reaches
+    the forced chain together, so the chain is fed in one call (the other case mixes rows, one token a step)."""
     embeds, valid = _prompts(model)
-    tables = _toy_fsm()
+    tables = _toy_fsm(with_13)
     fsm = TokenFSM.from_numpy(*tables)
+    assert fsm.chain_tokens.shape == (5, 2) and np.asarray(fsm.chain_tokens)[1].tolist() == [20, 21]
     start = np.array([0, 2, 0], np.int32)  # row 1 starts mid-machine (like a motion override)
-    out = generate(model, embeds, valid, max_new_tokens=4, fsm=fsm, start_states=start, return_logits=True)
-    expected = _reference(model, embeds, valid, tables, start)
+    out = generate(model, embeds, valid, max_new_tokens=6, fsm=fsm, start_states=start, return_logits=True)
+    expected, expected_logits = _reference(model, embeds, valid, tables, start)
     tokens, counts = np.asarray(out.tokens), np.asarray(out.num_tokens)
     for b, ids in enumerate(expected):
         assert counts[b] == len(ids) and tokens[b, : len(ids)].tolist() == ids
         assert np.all(tokens[b, len(ids):] == -1)
+        np.testing.assert_allclose(np.asarray(out.logits)[b, : len(ids)], expected_logits[b], atol=1e-4)
     assert np.asarray(out.finished).all() and counts[1] == 1
-    fast = generate(model, embeds, valid, max_new_tokens=4, fsm=fsm, start_states=start)  # sub-vocab scoring
+    if not with_13:
+        assert tokens[0, 1:3].tolist() == [20, 21] and tokens[2, 1:3].tolist() == [20, 21]
+    fast = generate(model, embeds, valid, max_new_tokens=6, fsm=fsm, start_states=start)  # sub-vocab scoring
     np.testing.assert_array_equal(np.asarray(fast.tokens), tokens)
 
 
@@ -158,7 +169,7 @@ def test_sampling_follows_the_machine_and_bad_tables_are_refused(model):
     vocab, allowed, nxt, final = tables
     seen = set()
     for seed in range(4):
-        out = generate(model, embeds, valid, max_new_tokens=4, fsm=fsm, temperature=5.0, key=jax.random.key(seed))
+        out = generate(model, embeds, valid, max_new_tokens=6, fsm=fsm, temperature=5.0, key=jax.random.key(seed))
         for row, count in zip(np.asarray(out.tokens), np.asarray(out.num_tokens)):
             state = 0
             for token in row[:count]:
@@ -171,6 +182,6 @@ def test_sampling_follows_the_machine_and_bad_tables_are_refused(model):
     with pytest.raises(GenerateInputError, match="allows no token"):
         TokenFSM.from_numpy(vocab, np.zeros_like(allowed), nxt, final)
     with pytest.raises(GenerateInputError, match="final state"):
-        generate(model, embeds, valid, max_new_tokens=4, fsm=fsm, start_states=np.array([0, 3, 0]))
+        generate(model, embeds, valid, max_new_tokens=6, fsm=fsm, start_states=np.array([0, 3, 0]))
     with pytest.raises(GenerateInputError, match="only one"):
-        generate(model, embeds, valid, max_new_tokens=4, fsm=fsm, eos_id=3)
+        generate(model, embeds, valid, max_new_tokens=6, fsm=fsm, eos_id=3)

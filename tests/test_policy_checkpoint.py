@@ -1,5 +1,5 @@
 """From a real training run to a served policy: train() 2 steps on a fixture, Policy.from_checkpoint, `motionvla serve`
-argument path with the openpi client, and `motionvla analyze embeddings --compare` and `motionvla analyze motion` on the checkpoint."""
+argument path with the openpi client, and `motionvla analyze embeddings --compare` / `analyze motion` on it."""
 
 import dataclasses
 import json

@@ -2,10 +2,10 @@
 
 Why from the pipeline's parts: the reference labels must come from the labeler exactly as the pipeline runs it (on the
 whole episode, with the dataset's fps and the split's signal quantiles), so rows, episodes, labels and images come
-from the data room's ``Pipeline`` (``loader.episode`` and ``records.load_image``), and the prediction from ``Policy`` as a
-client would call it (raw image + instruction). Per step: exact motion match, per-part match (x, y, z, tilt,
-rotate, gripper), action L1 in the dataset's units and in normalized units, and the action L1 when the policy is
-given the labeler's motion text (motion override), which shows what a correct motion is worth.
+from the data room's ``Pipeline`` (``loader.episode`` and ``records.load_image``), and the prediction from
+``Policy`` as a client would call it (raw image + instruction). Per step: exact motion match, per-part match (x, y,
+z, tilt, rotate, gripper), action L1 in the dataset's units and in normalized units, and the action L1 when the
+policy is given the labeler's motion text (motion override), which shows what a correct motion is worth.
 """
 
 from __future__ import annotations

@@ -49,10 +49,18 @@ class TokenFSM:
     allowed: jax.Array  # bool [S, U]
     next_state: jax.Array  # int32 [S, U]
     final: jax.Array  # bool [S]
+    # Forced chains (derived by from_numpy): when every live row stands at a run of >= W forced ids (states that
+    # allow exactly one id), W of them are fed in one model call instead of W single-token steps.
+    chain_tokens: jax.Array | None = None  # int32 [S, W]: the first W forced ids from each state (if chain_len == W)
+    chain_len: jax.Array | None = None  # int32 [S]: consecutive forced states starting at s, capped at W
+    chain_end: jax.Array | None = None  # int32 [S]: the state after the first W forced ids
 
     @classmethod
-    def from_numpy(cls, vocab, allowed, next_state, final) -> TokenFSM:
-        """Checked tables -> device arrays. Raises ``GenerateInputError`` on inconsistent tables."""
+    def from_numpy(cls, vocab, allowed, next_state, final, *, chain_width: int | None = None) -> TokenFSM:
+        """Checked tables -> device arrays. Raises ``GenerateInputError`` on inconsistent tables.
+
+        ``chain_width`` W: forced runs of at least W ids are fed W at a time (default: the longest run; a grammar
+        passes the length of the run every output goes through, e.g. a fixed header)."""
         vocab, allowed = np.asarray(vocab), np.asarray(allowed, bool)
         next_state, final = np.asarray(next_state), np.asarray(final, bool)
         states = final.shape[0] if final.ndim == 1 else -1
@@ -66,12 +74,46 @@ class TokenFSM:
         dead = np.flatnonzero(~final & ~allowed.any(axis=1))
         if dead.size:
             raise GenerateInputError(f"TokenFSM state {int(dead[0])} is not final and allows no token")
+        chain_tokens, chain_len, chain_end = _forced_chains(vocab, allowed, next_state, final, chain_width)
+        chains = {}
+        if chain_tokens.shape[1] >= 2:
+            chains = dict(chain_tokens=jnp.asarray(chain_tokens), chain_len=jnp.asarray(chain_len),
+                          chain_end=jnp.asarray(chain_end))
         return cls(vocab=jnp.asarray(vocab, jnp.int32), allowed=jnp.asarray(allowed),
-                   next_state=jnp.asarray(next_state, jnp.int32), final=jnp.asarray(final))
+                   next_state=jnp.asarray(next_state, jnp.int32), final=jnp.asarray(final), **chains)
 
     @property
     def num_states(self) -> int:
         return int(self.final.shape[0])
+
+
+def _forced_chains(vocab, allowed, next_state, final, width: int | None = None):
+    """Per state: the first W ids of the run of forced states (exactly one allowed id) starting there, the run's
+    length capped at W, and the state after those W ids. W = ``width`` or the longest run."""
+    states = allowed.shape[0]
+    forced = ~final & (allowed.sum(axis=1) == 1)
+    only = np.argmax(allowed, axis=1)
+    runs = []
+    for s in range(states):
+        ids, visited, state = [], [], s
+        while forced[state] and state not in visited:
+            visited.append(state)
+            ids.append(int(vocab[only[state]]))
+            state = int(next_state[state, only[state]])
+        runs.append((ids, visited + [state]))
+    longest = max((len(ids) for ids, _ in runs), default=0)
+    width = longest if width is None else int(width)
+    if width < 0:
+        raise GenerateInputError(f"chain_width must be >= 0, got {width}")
+    tokens = np.zeros((states, max(width, 1)), np.int32)
+    length = np.zeros(states, np.int32)
+    end = np.arange(states, dtype=np.int32)
+    for s, (ids, path) in enumerate(runs):
+        length[s] = min(len(ids), width)
+        if len(ids) >= width > 0:
+            tokens[s] = ids[:width]
+            end[s] = path[width]
+    return tokens, length, end
 
 
 def candidate_logits(model: Qwen2, hidden: jax.Array, ids: jax.Array) -> jax.Array:
@@ -134,7 +176,8 @@ def decode_fsm(model: Qwen2, embeds: jax.Array, valid: jax.Array, key: jax.Array
         t, done = carry[0], carry[4]
         return (t < max_new_tokens) & ~jnp.all(done)
 
-    def body(carry):
+    def step(carry):
+        """One token: feed the previous id, choose the next."""
         t, cache, prev, state, done, tokens, count, logits = carry
         ones = jnp.ones((batch, 1), bool)
         hidden, cache = model(model.embed(jnp.maximum(prev, 0)[:, None]), (lengths + t - 1)[:, None], ones,
@@ -148,6 +191,35 @@ def decode_fsm(model: Qwen2, embeds: jax.Array, valid: jax.Array, key: jax.Array
             logits = logits.at[:, t].set(full)
         count = count + (~done).astype(jnp.int32)
         return t + 1, cache, token, state, done | fsm.final[state], tokens, count, logits
+
+    width = 0 if fsm.chain_tokens is None else fsm.chain_tokens.shape[1]
+
+    def chain_step(carry):
+        """Every live row sits at the start of a W-long forced run: feed the previous id and the W forced ids in
+        one call, emit them, and choose the id after them from the last position (W + 1 tokens for one pass)."""
+        t, cache, prev, state, done, tokens, count, logits = carry
+        forced = fsm.chain_tokens[state]  # [B, W]
+        fed = jnp.concatenate([jnp.maximum(prev, 0)[:, None], forced], axis=1)
+        positions = (lengths + t - 1)[:, None] + jnp.arange(width + 1, dtype=jnp.int32)[None]
+        hidden, cache = model(model.embed(fed), positions, jnp.ones((batch, width + 1), bool), cache=cache)
+        after = fsm.chain_end[state]
+        cand, full = score(hidden[:, -1])
+        token, nxt = _choose_fsm(cand, fsm, after, keys[t + width], temperature, greedy)
+        emitted = jnp.where(done[:, None], -1, jnp.concatenate([forced, token[:, None]], axis=1))
+        tokens = jax.lax.dynamic_update_slice(tokens, emitted, (0, t))
+        if return_logits:
+            every = model.logits(hidden)  # [B, W + 1, V]: position i predicts token t + i
+            logits = jax.lax.dynamic_update_slice(logits, every, (0, t, 0))
+        state = jnp.where(done, state, nxt)
+        count = count + (width + 1) * (~done).astype(jnp.int32)
+        return t + width + 1, cache, emitted[:, -1], state, done | fsm.final[state], tokens, count, logits
+
+    def body(carry):
+        if width < 2:
+            return step(carry)
+        t, state, done = carry[0], carry[3], carry[4]
+        at_chain = jnp.all(done | (fsm.chain_len[state] == width)) & (t + width < max_new_tokens)
+        return jax.lax.cond(at_chain, chain_step, step, carry)
 
     _, _, _, _, done, tokens, count, logits = jax.lax.while_loop(cond, body, carry)
     return GenerateOutput(tokens=tokens, num_tokens=count, logits=logits, finished=done)

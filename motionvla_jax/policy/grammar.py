@@ -52,7 +52,9 @@ class MotionGrammar:
         return int(self.fsm_tables["allowed"].shape[0])
 
     def fsm(self) -> TokenFSM:
-        return TokenFSM.from_numpy(**self.fsm_tables)
+        """Device tables; the forced assistant header (after ``<|im_end|>``) is fed in one call."""
+        width = len(self.tail_ids) if self.action_start is not None else None
+        return TokenFSM.from_numpy(**self.fsm_tables, chain_width=width)
 
     def max_new_tokens(self, start: str) -> int:
         """Longest path from ``start`` ("motion" or "action") to the final state."""
@@ -76,7 +78,8 @@ class MotionGrammar:
             if self.action_start is None:
                 return motion, None
             if tuple(ids[: len(self.tail_ids)]) != self.tail_ids:
-                raise GrammarError(f"expected the assistant header {list(self.tail_ids)}, got {ids[:len(self.tail_ids)]}")
+                raise GrammarError(f"expected the assistant header {list(self.tail_ids)}, got "
+                                   f"{ids[:len(self.tail_ids)]}")
             ids = ids[len(self.tail_ids):]
         if self.action_start is None:
             return motion, None

@@ -120,7 +120,8 @@ class PolicyServer:
         if request.path == "/healthz":
             return connection.respond(http.HTTPStatus.OK, "OK\n")
         if "upgrade" not in request.headers.get("Connection", "").lower():
-            return connection.respond(http.HTTPStatus.NOT_FOUND, "not found: connect with a websocket, or GET /healthz\n")
+            return connection.respond(http.HTTPStatus.NOT_FOUND,
+                                      "not found: connect with a websocket, or GET /healthz\n")
         return None
 
     async def _handle(self, websocket) -> None:
