@@ -7,7 +7,7 @@ import pytest
 
 from motionvla_jax.cli import main
 from motionvla_jax.data import fixtures, sources
-from motionvla_jax.data.convert_format import Progress, convert_tfrecord_to_array_record
+from motionvla_jax.data.convert_format import convert_tfrecord_to_array_record
 
 
 @pytest.fixture(scope="module")
@@ -23,7 +23,7 @@ def test_round_trip_keeps_every_record(tfrecord_dir, tmp_path):
     out = io.StringIO()
     lengths = convert_tfrecord_to_array_record(src, tmp_path / "taco_play" / "0.1.0", stream=out)
     assert lengths == {"train": [2, 1, 2], "test": [1]}
-    assert "convert taco_play: 6/6" in out.getvalue()
+    assert "convert taco_play: 100%" in out.getvalue() and "6/6" in out.getvalue()
     dst = tmp_path / "taco_play" / "0.1.0"
     assert sorted(p.name for p in dst.glob("*array_record*")) == [
         "taco_play-test.array_record-00000-of-00001", "taco_play-train.array_record-00000-of-00003",
@@ -61,20 +61,12 @@ def test_convert_refuses_to_overwrite_and_non_tfrecord(tfrecord_dir, tmp_path):
 
 def test_cli_convert(tfrecord_dir, tmp_path, capsys):
     assert main(["data", "convert", "taco_play", "--data-dir", str(tfrecord_dir), "--out-dir", str(tmp_path)]) == 0
-    assert "wrote 6 episodes (train: 5, test: 1)" in capsys.readouterr().out
+    captured = capsys.readouterr()
+    assert "wrote 6 episodes (train: 5, test: 1)" in captured.out
+    assert "convert taco_play: 100%" in captured.err and "6/6" in captured.err  # the progress bar ran to the end
     assert len(sources.open_dataset("taco_play", tmp_path, "train")) == 5
     assert main(["data", "convert", "taco_play", "--data-dir", str(tmp_path / "missing"),
                  "--out-dir", str(tmp_path)]) == 2
-
-
-def test_progress_reports_rate_and_eta():
-    clock = iter([0.0, 1.0, 1.5, 4.0]).__next__
-    out = io.StringIO()
-    progress = Progress(3, "job", every_s=2.0, stream=out, clock=clock)
-    progress.update()  # t=1.0: too soon
-    progress.update()  # t=1.5: too soon
-    progress.update()  # t=4.0: done
-    assert out.getvalue() == "job: 3/3 (0.8/s, ETA 0s)\n"
 
 
 def test_cli_fixture_writes_a_readable_dataset(tmp_path, capsys):

@@ -248,12 +248,17 @@ def test_kill_9_during_an_atomic_write_leaves_the_old_whole_file(tmp_path):
 KILLED_CONVERT = """
 import sys, time
 from motionvla_jax.data import convert_format
-update = convert_format.Progress.update
-def slow_update(self, n=1):  # the real converter, paused after its first record so the parent can kill it
-    update(self, n)
-    print("converting", flush=True)
-    time.sleep(60)
-convert_format.Progress.update = slow_update
+make_progress = convert_format.make_progress
+def paused_progress(*args, **kwargs):  # the real converter, paused after its first record so the parent can kill it
+    bar = make_progress(*args, **kwargs)
+    update = bar.update
+    def slow_update(n=1):
+        update(n)
+        print("converting", flush=True)
+        time.sleep(60)
+    bar.update = slow_update
+    return bar
+convert_format.make_progress = paused_progress
 convert_format.convert_tfrecord_to_array_record(sys.argv[1], sys.argv[2])
 """
 

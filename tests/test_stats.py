@@ -43,7 +43,7 @@ def test_cache_is_reused_and_keyed_by_the_dataset(data_dir, tmp_path):
     out = io.StringIO()
     first = stats.dataset_statistics("jaco_play", data_dir, cache_dir=tmp_path, stream=out)
     files = list(tmp_path.glob("dataset_statistics_*.json"))
-    assert len(files) == 1 and "stats jaco_play: 5/5" in out.getvalue()
+    assert len(files) == 1 and "stats jaco_play: 100%" in out.getvalue() and "5/5" in out.getvalue()
     # A doctored cache file is what a second call returns: proof that it did not recompute.
     doctored = {**first, "num_transitions": -1}
     files[0].write_text(json.dumps(doctored))

@@ -11,11 +11,11 @@ import json
 import os
 import shutil
 import sys
-import time
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from pathlib import Path
 
 from motionvla_jax import atomic
+from motionvla_jax.progress import progress as make_progress
 from motionvla_jax.data.sources import TFRecordShards, check_shards_inside, open_builder, scan_tfrecord, tfrecord_frame
 
 FORMAT_SUFFIX = {"array_record": "array_record", "tfrecord": "tfrecord"}
@@ -59,28 +59,6 @@ def prepare_output_dir(dst: Path, *, stream=None) -> None:
         print(f"removed {stale} (left by an interrupted run)", file=stream)
 
 
-class Progress:
-    """Records done / total with rate and ETA, printed at most every ``every_s`` seconds."""
-
-    def __init__(self, total: int, label: str, *, every_s: float = 2.0, stream=None,
-                 clock: Callable[[], float] = time.monotonic):
-        self.total, self.label, self.every_s = total, label, every_s
-        self.stream = stream if stream is not None else sys.stderr
-        self.clock = clock
-        self.start = self.last = clock()
-        self.done = 0
-
-    def update(self, n: int = 1) -> None:
-        self.done += n
-        now = self.clock()
-        if now - self.last >= self.every_s or self.done == self.total:
-            self.last = now
-            elapsed = max(now - self.start, 1e-9)
-            rate = self.done / elapsed
-            eta = (self.total - self.done) / rate if rate > 0 else float("inf")
-            print(f"{self.label}: {self.done}/{self.total} ({rate:.1f}/s, ETA {eta:.0f}s)", file=self.stream)
-
-
 def convert_tfrecord_to_array_record(src_dir: str | os.PathLike, dst_dir: str | os.PathLike, *,
                                      progress_every_s: float = 2.0, stream=None) -> dict[str, list[int]]:
     """Convert one prepared TFRecord dataset directory (``.../NAME/VERSION``) into array_record at ``dst_dir``.
@@ -102,10 +80,10 @@ def convert_tfrecord_to_array_record(src_dir: str | os.PathLike, dst_dir: str | 
     for paths in splits.values():
         check_shards_inside(src, paths)
     total = sum(len(scan_tfrecord(p)) for paths in splits.values() for p in paths)
-    progress = Progress(total, f"convert {name}", every_s=progress_every_s, stream=stream)
     lengths: dict[str, list[int]] = {}
     # Built in DST.partial-PID-X and renamed into place at the end: a kill leaves no directory that looks finished.
-    with atomic.atomic_dir(dst) as work:
+    with atomic.atomic_dir(dst) as work, make_progress(total, f"convert {name}", every_s=progress_every_s,
+                                                       stream=stream, unit="episode") as progress:
         for split, paths in splits.items():
             lengths[split] = []
             for shard, path in enumerate(paths):

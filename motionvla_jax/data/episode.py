@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import io
 
 import numpy as np
 
@@ -79,16 +78,17 @@ class StandardEpisode:
 
 
 def decode_image(data: bytes, *, dataset: str, episode: int | str, step: int, field: str = "image") -> np.ndarray:
-    """Decode one JPEG/PNG image to uint8 [H, W, 3], raising ``ImageDecodeError`` that says where it came from."""
-    from PIL import Image, UnidentifiedImageError
+    """Decode one JPEG/PNG image to uint8 [H, W, 3] (``augment.decode_image``, the one decoder), raising
+    ``ImageDecodeError`` that says where it came from."""
+    from PIL import UnidentifiedImageError
+
+    from motionvla_jax.data.augment import decode_image as to_rgb
 
     try:
-        with Image.open(io.BytesIO(data)) as image:
-            array = np.asarray(image.convert("RGB"), dtype=np.uint8)
+        return np.asarray(to_rgb(data), dtype=np.uint8)
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as err:
         raise ImageDecodeError(f"cannot decode image ({len(data)} bytes): {err}", dataset=dataset, episode=episode,
                                step=step, field=field) from None
-    return array
 
 
 def _check_finite(values: np.ndarray, field: str, where: dict) -> None:

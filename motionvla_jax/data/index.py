@@ -13,7 +13,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from motionvla_jax.data.convert_format import Progress
+from motionvla_jax.progress import progress as make_progress
 from motionvla_jax.data.episode import StandardEpisode
 from motionvla_jax.data.errors import DataError
 from motionvla_jax.data.skips import SkipCounter, reason_of
@@ -68,14 +68,14 @@ def build_index(
     it is raised as is (it names dataset, episode, step and field).
     """
     lengths = np.zeros(num_episodes, dtype=np.int32)
-    progress = Progress(num_episodes, f"indexing {dataset} episodes", every_s=progress_every_s)
-    for episode in range(num_episodes):
-        try:
-            lengths[episode] = len(load_episode(episode))
-        except DataError as err:
-            if strict:
-                raise
-            skips.add(dataset, reason_of(err))
-            logger.debug("skipping %s", err)
-        progress.update()
+    with make_progress(num_episodes, f"indexing {dataset}", every_s=progress_every_s, unit="episode") as progress:
+        for episode in range(num_episodes):
+            try:
+                lengths[episode] = len(load_episode(episode))
+            except DataError as err:
+                if strict:
+                    raise
+                skips.add(dataset, reason_of(err))
+                logger.debug("skipping %s", err)
+            progress.update()
     return StepIndex(dataset=dataset, rows=rows_from_lengths(lengths), episode_lengths=lengths)

@@ -7,16 +7,15 @@ and the labeler-signal code. A changed dataset or transform gets a new key, henc
 
 from __future__ import annotations
 
-import hashlib
 import inspect
 import json
 import logging
-import os
 from pathlib import Path
 
 import numpy as np
 
 from motionvla_jax import atomic
+from motionvla_jax.data import cache
 
 CACHE_VERSION = "motionvla-index-1"
 
@@ -31,15 +30,9 @@ def cache_file(source, split: str, signal_code: tuple) -> Path | None:
     if not isinstance(source, StandardSource):
         return None
     path = Path(source.raw.path)
-    digest = hashlib.sha256()
-    for part in (CACHE_VERSION, stats.statistics_key(path, source.spec, split),
-                 *(inspect.getsource(fn) for fn in signal_code)):
-        digest.update(part.encode())
-        digest.update(b"\0")
-    name = f"motionvla_index_{digest.hexdigest()[:32]}.npz"
-    if os.access(path, os.W_OK):
-        return path / name
-    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "motionvla" / name
+    digest = cache.key(CACHE_VERSION, stats.statistics_key(path, source.spec, split),
+                       *(inspect.getsource(fn) for fn in signal_code))
+    return cache.location(path, f"motionvla_index_{digest[:32]}.npz")
 
 
 def load(path: Path | None) -> tuple[np.ndarray, dict[str, int], np.ndarray, np.ndarray] | None:

@@ -6,7 +6,6 @@ states are kept. ``q01``/``q99`` are ``np.quantile`` over all transitions (REFER
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import sys
@@ -16,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from motionvla_jax import atomic
-from motionvla_jax.data import registry
+from motionvla_jax.data import cache, registry
 from motionvla_jax.data.errors import DataError
 from motionvla_jax.motion.magnitude import MAX_ABS_VALUE
 
@@ -56,23 +55,14 @@ def compute_statistics(episodes: Iterable[tuple[np.ndarray, np.ndarray | None]],
 
 def statistics_key(dataset_path: Path, spec: registry.DatasetSpec, split: str) -> str:
     """sha256 of the dataset's info + features, the split and the standardization's source."""
-    digest = hashlib.sha256()
-    for part in (CACHE_VERSION, split, (dataset_path / "dataset_info.json").read_text(),
-                 (dataset_path / "features.json").read_text(), spec.source_fingerprint()):
-        digest.update(part.encode())
-        digest.update(b"\0")
-    return digest.hexdigest()
+    files = ("dataset_info.json", "features.json") if spec.source_format == "rlds" else ("meta/info.json",)
+    return cache.key(CACHE_VERSION, split, *((dataset_path / f).read_text() for f in files),
+                     spec.source_fingerprint())
 
 
 def cache_path(dataset_path: Path, key: str, cache_dir: str | os.PathLike | None = None) -> Path:
     """``DATASET_DIR/dataset_statistics_<key>.json``, or under a user cache dir when the dataset is read-only."""
-    filename = f"dataset_statistics_{key}.json"
-    if cache_dir is not None:
-        return Path(cache_dir) / filename
-    if os.access(dataset_path, os.W_OK):
-        return dataset_path / filename
-    root = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "motionvla"
-    return root / filename
+    return cache.location(dataset_path, f"dataset_statistics_{key}.json", cache_dir)
 
 
 def dataset_statistics(name: str, data_dir: str | os.PathLike, *, split: str = "all", version: str | None = None,
@@ -83,20 +73,21 @@ def dataset_statistics(name: str, data_dir: str | os.PathLike, *, split: str = "
     ``skip_bad_episodes=True`` leaves out episodes that raise a ``DataError`` and reports their count as
     ``num_skipped_episodes``; by default the first bad episode raises.
     """
-    from motionvla_jax.data.convert_format import Progress
-    from motionvla_jax.data.sources import StandardSource
+    from motionvla_jax.progress import progress as make_progress
+    from motionvla_jax.data.sources import open_dataset
 
     stream = stream if stream is not None else sys.stderr
-    source = StandardSource(name, data_dir, split, version=version)
-    path = source.raw.path
+    source = open_dataset(name, data_dir, split, version=version)
+    path = source.raw.path if hasattr(source, "raw") else source.path  # RLDS: .../NAME/VERSION; LeRobot: its root
     target = cache_path(path, statistics_key(path, source.spec, split), cache_dir)
     if use_cache and target.is_file():
         cached = _read_cache(target, stream)
         # A cache written by a skipping run must not hide bad episodes from a strict one: recompute (and raise).
         if cached is not None and (skip_bad_episodes or not cached.get("num_skipped_episodes")):
             print(f"stats {name}: cached {target}", file=stream)
+            warn_narrow_dimensions(name, cached, stream)
             return cached
-    progress = Progress(len(source), f"stats {name}", every_s=progress_every_s, stream=stream)
+    progress = make_progress(len(source), f"stats {name}", every_s=progress_every_s, stream=stream, unit="episode")
     skipped = 0
 
     def episodes():
@@ -114,13 +105,39 @@ def dataset_statistics(name: str, data_dir: str | os.PathLike, *, split: str = "
                 progress.update()
             yield episode.actions, episode.states
 
-    entry = compute_statistics(episodes())
+    with progress:
+        entry = compute_statistics(episodes())
     entry["num_skipped_episodes"] = skipped
+    warn_narrow_dimensions(name, entry, stream)
     try:
         atomic.write_text(target, json.dumps(entry, indent=2))  # a concurrent reader never sees half a file
     except OSError as err:  # the cache only saves time: an unwritable one is said, not fatal
         print(f"stats {name}: cache not written ({err})", file=stream)
     return entry
+
+
+ACTION_DIMENSIONS = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper")
+
+
+def narrow_dimensions(entry: dict, *, atol: float = 1e-6, rtol: float = 1e-3) -> list[str]:
+    """Normalized action dimensions whose q01 ~= q99: ``2 (a - q01) / (q99 - q01) - 1`` blows tiny noise up to
+    full-scale values there (a known cause of diverging losses). One line per dimension, naming it."""
+    action = entry["action"]
+    out = []
+    for d, (lo, hi, used) in enumerate(zip(action["q01"], action["q99"], action["mask"])):
+        if used and abs(hi - lo) <= atol + rtol * max(abs(lo), abs(hi)):
+            label = ACTION_DIMENSIONS[d] if d < len(ACTION_DIMENSIONS) else str(d)
+            out.append(f"action dimension {d} ({label}) has q01 ~= q99 ({lo:.6g} .. {hi:.6g}): normalizing by this "
+                       "range magnifies noise; check the declaration (a constant or missing dimension?)")
+    return out
+
+
+def warn_narrow_dimensions(name: str, entry: dict, stream) -> list[str]:
+    """Prints each narrow dimension of ``entry`` as ``stats NAME: warning: ...``; returns the lines."""
+    lines = narrow_dimensions(entry)
+    for line in lines:
+        print(f"stats {name}: warning: {line}", file=stream)
+    return lines
 
 
 def _read_cache(path: Path, stream) -> dict | None:

@@ -4,8 +4,6 @@ JSON files, and labelling many episodes in padded batches with progress."""
 from __future__ import annotations
 
 import json
-import sys
-import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,6 +14,7 @@ from motionvla_jax.motion.config import AdaptiveConfig, FixedConfig
 from motionvla_jax.motion.errors import MotionInputError, where
 from motionvla_jax.motion.labeler import ACTION_DIMS, check_fps, label_batch
 from motionvla_jax.motion.magnitude import first_unrepresentable
+from motionvla_jax.progress import progress as make_progress
 
 
 class IntegerActionsWarning(UserWarning):
@@ -215,22 +214,6 @@ def load_stats(path: str | Path, key: str | None = None) -> tuple[np.ndarray, np
     return out[0], out[1]
 
 
-class Progress:
-    """Prints `what i/n (ETA s)` to stderr at most once a second, and once at the end."""
-
-    def __init__(self, total: int, what: str, stream=None) -> None:
-        self.total, self.what, self.stream = total, what, stream or sys.stderr
-        self.start = self.last = time.perf_counter()
-
-    def update(self, done: int) -> None:
-        now = time.perf_counter()
-        if now - self.last < 1.0 and done < self.total:
-            return
-        self.last = now
-        eta = (now - self.start) / max(done, 1) * (self.total - done)
-        print(f"{self.what} {done}/{self.total} ({now - self.start:.1f}s, ETA {eta:.1f}s)", file=self.stream)
-
-
 def label_file(episodes: EpisodeFile, fps: float, q01, q99, *, method: str = "adaptive",
                config: AdaptiveConfig | FixedConfig | None = None, batch_steps: int = 1 << 20,
                progress: bool = True) -> list[np.ndarray]:
@@ -239,7 +222,7 @@ def label_file(episodes: EpisodeFile, fps: float, q01, q99, *, method: str = "ad
     order = np.argsort(lengths, kind="stable")
     starts = episodes.starts
     out: list[np.ndarray | None] = [None] * len(lengths)
-    meter = Progress(len(lengths), "labelled episodes") if progress else None
+    meter = make_progress(len(lengths), "labelling", unit="episode", disable=not progress)
     i = 0
     while i < len(order):
         # Longest episode last in the sorted order: a batch holds episodes of similar length.
@@ -255,9 +238,9 @@ def label_file(episodes: EpisodeFile, fps: float, q01, q99, *, method: str = "ad
                             source=episodes.source)
         for row, e in enumerate(chunk):
             out[e] = codes[row, :lengths[e]]
+        meter.update(j - i)
         i = j
-        if meter:
-            meter.update(i)
+    meter.close()
     return out  # type: ignore[return-value]
 
 
