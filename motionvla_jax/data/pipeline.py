@@ -356,7 +356,7 @@ def plan_dataset(config: PipelineConfig, name: str, source: Sequence, counter: s
     statistics."""
     from motionvla_jax.data import registry
 
-    spec = registry.get(name)
+    spec = registry.get(name, config.data_dir)
     labeler = config.labeler_for(name)
     signal = spec.motion_signal if labeler.signal == "auto" else labeler.signal
     cache = index_cache.cache_file(source, config.split, motion_signal_code(signal))  # holds the signal's q01/q99
@@ -415,7 +415,7 @@ def build_pipeline(
     names = []
     for name in config.datasets:
         try:
-            registry.get(name)
+            registry.get(name, config.data_dir)
         except errors.UnknownDatasetError:
             if config.strict:
                 raise

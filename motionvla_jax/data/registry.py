@@ -44,6 +44,12 @@ class DatasetSpec:
     # The motion labeler's input by default: "states" labels the realized end-effector path where the episode
     # records it (else the actions); "actions" the standardized actions (Bridge: they are its state deltas).
     motion_signal: str = "states"
+    # Declared datasets (data/declared.py): "rlds" or "lerobot" storage, the declaration file, its text (part of
+    # the cache keys) and a check of the declaration against the dataset's own features, run when it is opened.
+    source_format: str = "rlds"
+    declaration: str | None = None
+    fingerprint: str = ""
+    check_features: Callable[..., None] | None = None
 
     def __post_init__(self):
         if not self.name or not self.versions:
@@ -74,7 +80,9 @@ class DatasetSpec:
 
     def source_fingerprint(self) -> str:
         """Source text of the standardization (function + shared helpers), part of the statistics cache key."""
-        return inspect.getsource(self.standardize_fn) + inspect.getsource(tr) + inspect.getsource(StepTable)
+        fn = self.standardize_fn
+        fn_source = inspect.getsource(fn if inspect.isfunction(fn) else type(fn))  # declared: a picklable object
+        return fn_source + inspect.getsource(tr) + inspect.getsource(StepTable) + self.fingerprint
 
 
 ALL = slice(None)
@@ -224,9 +232,16 @@ def names() -> tuple[str, ...]:
     return tuple(_REGISTRY)
 
 
-def get(name: str) -> DatasetSpec:
-    """The spec of a registered dataset; ``UnknownDatasetError`` (a ValueError) lists the known names."""
-    try:
+def get(name: str, data_dir: str | None = None) -> DatasetSpec:
+    """The spec of a registered dataset, else of a declared one (``DATA_DIR/NAME/motionvla_dataset.json`` or
+    ``MOTIONVLA_DATASET_SPECS``, see data/declared.py); ``UnknownDatasetError`` (a ValueError) lists the known names."""
+    if name in _REGISTRY:
         return _REGISTRY[name]
-    except KeyError:
-        raise UnknownDatasetError(f"unknown dataset {name!r}; registered: {', '.join(_REGISTRY)}") from None
+    from motionvla_jax.data import declared
+
+    spec = declared.find(name, data_dir)
+    if spec is not None:
+        return spec
+    where = " or ".join(str(p) for p in declared.candidates(name, data_dir)) or f"DATA_DIR/{name}/motionvla_dataset.json"
+    raise UnknownDatasetError(f"unknown dataset {name!r}; registered: {', '.join(_REGISTRY)}; no declaration at "
+                              f"{where} (docs/own_data.md)")

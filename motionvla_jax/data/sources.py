@@ -26,7 +26,7 @@ def dataset_dir(name: str, data_dir: str | os.PathLike, version: str | None = No
 
     Without ``version`` the registry's release versions are tried newest first.
     """
-    spec = registry.get(name)
+    spec = registry.get(name, data_dir)
     root = Path(data_dir) / name
     if version is not None:
         check_version(version)
@@ -303,8 +303,10 @@ class StandardSource(Sequence):
 
     def __init__(self, name: str, data_dir: str | os.PathLike, split: str = "train", *, version: str | None = None,
                  verify_crc: bool = True):
-        self.spec = registry.get(name)
+        self.spec = registry.get(name, data_dir)
         self.raw = EpisodeSource(dataset_dir(name, data_dir, version), split, verify_crc=verify_crc)
+        if self.spec.check_features is not None:  # a declared dataset: its declaration against features.json
+            self.spec.check_features(self.spec, self.raw.info.features, self.raw.path / "features.json")
 
     def __len__(self) -> int:
         return len(self.raw)
@@ -313,6 +315,10 @@ class StandardSource(Sequence):
         return self.spec.standardize(self.raw[index], episode=index)
 
 
-def open_dataset(name: str, data_dir: str | os.PathLike, split: str = "train", **kwargs) -> StandardSource:
-    """Standardized episodes of registered dataset ``name`` under ``data_dir`` (tfds layout)."""
+def open_dataset(name: str, data_dir: str | os.PathLike, split: str = "train", **kwargs) -> Sequence[StandardEpisode]:
+    """Standardized episodes of dataset ``name`` under ``data_dir``: tfds layout, or a declared LeRobot dataset."""
+    if registry.get(name, data_dir).source_format == "lerobot":
+        from motionvla_jax.data.lerobot import LeRobotSource
+
+        return LeRobotSource(name, data_dir, split, **{k: v for k, v in kwargs.items() if k != "verify_crc"})
     return StandardSource(name, data_dir, split, **kwargs)
