@@ -149,3 +149,18 @@ def test_stats_cli_on_a_declared_dataset_warns_about_the_narrow_dimension(data_d
     np.testing.assert_allclose(entry["action"]["q99"], np.quantile(actions.astype(np.float64), 0.99, 0), atol=1e-7)
     assert stats.narrow_dimensions(entry) == [line.split("warning: ", 1)[1] for line in err.splitlines()
                                               if "warning: action dimension" in line]
+
+
+def test_declaration_found_through_the_env_var_when_it_cannot_sit_beside_the_data(data_dir, tmp_path, monkeypatch):
+    root, _ = data_dir
+    readonly = tmp_path / "data"
+    (readonly / NAME).mkdir(parents=True)
+    (readonly / NAME / "1.0.0").symlink_to(root / NAME / "1.0.0", target_is_directory=True)
+    with pytest.raises(UnknownDatasetError):
+        registry.get(NAME, readonly)
+    specs = tmp_path / "specs"
+    specs.mkdir()
+    (specs / f"{NAME}.json").write_text(json.dumps(DECLARATION))
+    monkeypatch.setenv(declared.SEARCH_ENV, str(specs))
+    assert registry.get(NAME, readonly).declaration == str(specs / f"{NAME}.json")
+    assert len(sources.open_dataset(NAME, readonly)) == 3

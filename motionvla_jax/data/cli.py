@@ -41,7 +41,8 @@ def register(subparsers) -> None:
 
 
 def _dataset_arguments(parser: argparse.ArgumentParser, *, version: bool = True) -> None:
-    parser.add_argument("name", help="registered dataset name (see the registry in docs/data.md)")
+    parser.add_argument("name", help="registered dataset name (docs/data.md), or one declared in "
+                                        "DATA_DIR/NAME/motionvla_dataset.json (docs/own_data.md)")
     parser.add_argument("--data-dir", required=True, help="tfds data dir holding NAME/VERSION/")
     if version:
         parser.add_argument("--version", help="dataset version (default: the release version in the registry)")
