@@ -174,3 +174,27 @@ def test_grain_pipeline_mixes_lerobot_with_a_declared_rlds_dataset(data_dir):
     assert batch.images.shape[0] == 8 and set(np.unique(batch.dataset_index)) <= {0, 1}
     assert np.all(np.abs(batch.actions[:, :6]) <= 1) and batch.motion_codes.shape == (8, 6)
     assert int(batch.loss_mask.sum()) > 0
+
+
+def test_image_features_stored_in_the_parquet_as_png_bytes(data_dir, tmp_path):
+    import shutil
+
+    from PIL import Image
+
+    root, _, _ = data_dir
+    shutil.copytree(root / NAME, tmp_path / NAME, ignore=shutil.ignore_patterns("videos", "dataset_statistics_*"))
+    data_file = tmp_path / NAME / "data" / "chunk-000" / "file-000.parquet"
+    table = pq.read_table(data_file)
+    pngs = []
+    for i in range(table.num_rows):
+        buffer = io.BytesIO()
+        Image.fromarray(np.full((8, 8, 3), _level(i), np.uint8)).save(buffer, format="PNG")
+        pngs.append({"bytes": buffer.getvalue(), "path": None})
+    pq.write_table(table.append_column(KEY, pa.array(pngs, pa.struct([("bytes", pa.binary()), ("path", pa.string())]))),
+                   data_file)
+    info = json.loads((tmp_path / NAME / "meta" / "info.json").read_text())
+    info["features"][KEY] = {"dtype": "image", "shape": [8, 8, 3], "names": ["height", "width", "channel"]}
+    (tmp_path / NAME / "meta" / "info.json").write_text(json.dumps(info))
+    episode = sources.open_dataset(NAME, tmp_path)[1].decode_images()
+    assert episode.images.shape == (LENGTHS[1], 8, 8, 3)
+    np.testing.assert_array_equal(episode.images[:, 0, 0, 0], [_level(LENGTHS[0] + t) for t in range(LENGTHS[1])])

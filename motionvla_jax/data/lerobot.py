@@ -11,7 +11,8 @@ episode: ``episode_index``, ``length``, ``data/chunk_index``, ``data/file_index`
 
 A frame's image is the video frame shown at ``from_timestamp + timestamp`` of its episode, matched within
 ``tolerance_s`` (the frame grid is exact in the mp4's time base), so images are frame-exact against the parquet
-timestamps or the episode raises a ``DataError`` naming the file, episode, step and key. Episodes are handed to
+timestamps or the episode raises a ``DataError`` naming the file, episode, step and key. An ``image`` feature
+(PNG/JPEG bytes in a ``{bytes, path}`` struct column) is passed on encoded, as RLDS images are. Episodes are handed to
 the declared ``DatasetSpec.standardize`` as step dicts keyed by LeRobot's feature names, so the declaration, the
 statistics, the motion labels and the grain pipeline are the RLDS ones.
 """
@@ -190,16 +191,16 @@ class LeRobotSource(Sequence):
                     raise MissingFieldError(f"task_index {int(task)} is not in meta/tasks.parquet", step=t,
                                             field="task_index", file=str(data_file), **where)
                 steps[t]["task"] = self._tasks[int(task)]
-        frames = self._frames(ep, timestamps, where)
+        if self.info["features"][self.spec.image_key].get("dtype") == "image":
+            frames = image_bytes(table, self.spec.image_key, data_file, where)[order]  # encoded PNG/JPEG per frame
+        else:
+            frames = self._frames(ep, timestamps, where)
         for t, frame in enumerate(frames):
             steps[t][self.spec.image_key] = frame
         return {"steps": steps}
 
     def _frames(self, ep: dict, timestamps: np.ndarray, where: dict) -> np.ndarray:
         key = self.spec.image_key
-        if self.info["features"][key].get("dtype") != "video":
-            raise LeRobotFormatError(f"{self.path / 'meta' / 'info.json'}: {key}: only video image features are "
-                                     "read (dtype 'video')")
         file = self._template("video_path", video_key=key, chunk_index=int(ep[f"videos/{key}/chunk_index"]),
                               file_index=int(ep[f"videos/{key}/file_index"]))
         wanted = float(ep[f"videos/{key}/from_timestamp"]) + timestamps
@@ -209,6 +210,25 @@ class LeRobotSource(Sequence):
         episode = self.rows[index % len(self)] if -len(self) <= index < len(self) else index
         raw = self.raw_episode(index)
         return self.spec.standardize(raw, episode=int(self._episodes["episode_index"][episode]))
+
+
+def image_bytes(table, key: str, file: Path, where: dict) -> np.ndarray:
+    """Encoded images of an ``image`` feature, stored by LeRobot as a struct column ``{bytes, path}`` per frame."""
+    import pyarrow as pa
+
+    if key not in table.column_names:
+        raise LeRobotFormatError(f"{file}: no column {key!r} (has {', '.join(table.column_names)})")
+    column = table.column(key).combine_chunks()
+    if not pa.types.is_struct(column.type) or column.type.get_field_index("bytes") < 0:
+        raise ShapeError(f"expected an image struct {{bytes, path}}, got {column.type}", field=key, file=str(file),
+                         **where)
+    values = column.field("bytes").to_pylist()
+    for t, value in enumerate(values):
+        if not isinstance(value, bytes) or not value:
+            raise MissingFieldError("image has no bytes (only a path?)", step=t, field=key, file=str(file), **where)
+    out = np.empty(len(values), dtype=object)
+    out[:] = values
+    return out
 
 
 def decode_frames(file: Path, wanted: np.ndarray, tolerance_s: float, *, dataset: str, episode: int,
