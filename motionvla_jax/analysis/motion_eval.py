@@ -54,7 +54,7 @@ def held_out_pipeline(policy, data_dir: str, split: str):
 def evaluate_motion(policy, pipe, *, max_samples: int = 256, batch_size: int = 8, progress: bool = True,
                     oracle: bool = True) -> MotionReport:
     """Runs ``policy`` on up to ``max_samples`` steps of ``pipe`` (a held-out ``Pipeline`` of one dataset)."""
-    from tqdm import tqdm
+    from motionvla_jax.progress import progress as progress_bar
 
     from motionvla_jax.data.normalize import normalize_actions
     from motionvla_jax.data.records import load_image
@@ -67,7 +67,7 @@ def evaluate_motion(policy, pipe, *, max_samples: int = 256, batch_size: int = 8
     if len(rows) == 0:
         raise ValueError(f"dataset {policy.unnorm_key!r}, split {pipe.loader.config.split!r}: no steps to evaluate")
     truth_codes, truth_actions, pred_codes, pred_actions, oracle_actions = [], [], [], [], []
-    bar = tqdm(total=len(rows), desc=f"analyze motion {policy.unnorm_key}", unit="step", disable=not progress)
+    bar = progress_bar(len(rows), f"analyze motion {policy.unnorm_key}", unit="step", disable=not progress)
     for start in range(0, len(rows), batch_size):
         chunk = rows[start:start + batch_size]
         images, instructions, codes, actions = [], [], [], []
