@@ -164,3 +164,12 @@ def test_declaration_found_through_the_env_var_when_it_cannot_sit_beside_the_dat
     monkeypatch.setenv(declared.SEARCH_ENV, str(specs))
     assert registry.get(NAME, readonly).declaration == str(specs / f"{NAME}.json")
     assert len(sources.open_dataset(NAME, readonly)) == 3
+
+
+def test_state_takes_no_action_keys_and_the_action_needs_a_gripper_index():
+    with pytest.raises(declared.DeclarationError) as info:
+        declared.parse({"name": "x", "fps": 5, "image_key": "i", "action": {"key": "a", "gripper_at": None},
+                        "state": {"key": "s", "gripper": {"open": "low"}}}, "x.json")
+    assert info.value.problems == [
+        "x.json: action.gripper_at: must be a non-negative integer index, got None",
+        "x.json: state.gripper: unknown key (known: key, position_at, rotation, rotation_at)"]

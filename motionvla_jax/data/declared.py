@@ -116,9 +116,12 @@ class DeclaredStandardize:
         if self.encoding == "delta":
             actions = _cat(self.action.position(a), self.action.euler(a), gripper)
         else:  # absolute target pose -> delta from the current state, rotation composed in the base frame
-            r_target = tr.matrix_from_euler(self.action.euler(a))
-            r_state = tr.matrix_from_euler(self.state.euler(s))
-            d_rot = tr.euler_from_matrix(r_target @ np.swapaxes(r_state, -1, -2))
+            if self.action.rotation == "none":  # position targets only: the orientation is not commanded
+                d_rot = np.zeros((len(a), 3), np.float32)
+            else:
+                r_target = tr.matrix_from_euler(self.action.euler(a))
+                r_state = tr.matrix_from_euler(self.state.euler(s))
+                d_rot = tr.euler_from_matrix(r_target @ np.swapaxes(r_state, -1, -2))
             actions = _cat(self.action.position(a) - self.state.position(s), d_rot, gripper)
         states = _state(self.state.position(s), self.state.euler(s), actions) if s is not None else None
         return Standardized(actions, states, ALL)
@@ -136,8 +139,8 @@ def _layout(problems: list[str], where: str, block: Any, *, is_action: bool) -> 
     if not isinstance(block, Mapping):
         problems.append(f"{where}: must be an object with at least 'key'")
         return None
-    known = {"key", "rotation", "position_at", "rotation_at", "encoding", "gripper"} | (
-        {"gripper_at"} if is_action else set())
+    known = {"key", "rotation", "position_at", "rotation_at"} | (
+        {"gripper_at", "encoding", "gripper"} if is_action else set())
     for extra in sorted(set(block) - known):
         problems.append(f"{where}.{extra}: unknown key (known: {', '.join(sorted(known))})")
     ok = True
@@ -152,7 +155,7 @@ def _layout(problems: list[str], where: str, block: Any, *, is_action: bool) -> 
     defaults = {"position_at": 0, "rotation_at": 3, "gripper_at": 6 if is_action else None}
     for name, default in defaults.items():
         value = block.get(name, default)
-        if value is not None and (not isinstance(value, int) or isinstance(value, bool) or value < 0):
+        if (value is not None or is_action) and (not isinstance(value, int) or isinstance(value, bool) or value < 0):
             problems.append(f"{where}.{name}: must be a non-negative integer index, got {value!r}")
             ok = False
         ints[name] = value
