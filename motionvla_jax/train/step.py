@@ -20,12 +20,12 @@ import optax
 from motionvla_jax.batch import Batch
 from motionvla_jax.models.vla import first_targets, text_valid, token_metrics
 from motionvla_jax.parallel.rules import constrain
-from motionvla_jax.tokens import ActionTokenizer
+from motionvla_jax.tokens import QWEN, ActionTokenizer
 from motionvla_jax.train.state import Parts
 
 ACTION_DIM = 7
 # Summed per micro-batch, then divided by the totals (exact accumulation); the rest are recomputed from sums.
-_SUMMED = ("nll_sum", "motion_correct", "action_correct", "num_motion_targets", "num_action_targets",
+_SUMMED = ("nll_sum", "num_targets", "motion_correct", "action_correct", "num_motion_targets", "num_action_targets",
            "action_l1_sum", "action_rows", "dropped_targets")
 
 
@@ -42,7 +42,8 @@ def _unnormalize(values: jax.Array, dataset_index: jax.Array, table: Mapping[str
     return jnp.where(mask, 0.5 * (values + 1) * (hi - lo) + lo, values)
 
 
-def batch_sums(model, batch: Batch, *, max_targets: int | None, table: Mapping[str, jax.Array]) -> dict:
+def batch_sums(model, batch: Batch, *, max_targets: int | None, table: Mapping[str, jax.Array],
+               end_id: int = QWEN.im_end) -> dict:
     """Sums over one (micro-)batch: NLL, correct predictions, target counts, de-normalized action L1."""
     cfg = model.config
     tokens, lengths = batch.tokens, batch.lengths
@@ -55,13 +56,18 @@ def batch_sums(model, batch: Batch, *, max_targets: int | None, table: Mapping[s
         index, mask, dropped = first_targets(mask, max_targets)
         logits = model.target_logits(batch.images, tokens, lengths, index)
         targets = jnp.take_along_axis(targets, index, axis=1)
-    loss, metrics = token_metrics(logits, targets, mask, action_begin=cfg.action_begin,
-                                  num_action_tokens=cfg.num_action_tokens)
-    n_motion, n_action = metrics["num_motion_targets"], metrics["num_action_targets"]
+    loss, _ = token_metrics(logits, targets, mask, action_begin=cfg.action_begin,
+                            num_action_tokens=cfg.num_action_tokens)
+    # Accuracies: action tokens, and motion text; the turns' end tokens count in the loss but in neither accuracy
+    # (a "w/o motion" run would otherwise report the <|im_end|> after its actions as perfect motion).
+    predicted = jnp.argmax(logits, axis=-1).astype(jnp.int32)
+    correct = predicted == targets
+    is_action = mask & (targets >= cfg.action_begin) & (targets < cfg.action_begin + cfg.num_action_tokens)
+    is_motion = mask & ~is_action & (targets != end_id)
+    n_motion, n_action = jnp.sum(is_motion), jnp.sum(is_action)
+    n_targets = jnp.sum(mask)
 
     # Action L1 in the dataset's own units: the first 7 action targets of a row are its action dimensions.
-    predicted = jnp.argmax(logits, axis=-1).astype(jnp.int32)
-    is_action = mask & (targets >= cfg.action_begin) & (targets < cfg.action_begin + cfg.num_action_tokens)
     order = jnp.argsort(~is_action, axis=1, stable=True)[:, :ACTION_DIM]
     has_action = jnp.sum(is_action, axis=1) >= ACTION_DIM
     codec = ActionTokenizer(begin_id=cfg.action_begin, num_bins=cfg.num_action_tokens)
@@ -71,9 +77,10 @@ def batch_sums(model, batch: Batch, *, max_targets: int | None, table: Mapping[s
     true = _unnormalize(batch.actions.astype(jnp.float32), batch.dataset_index, table)
     l1 = jnp.where(has_action, jnp.mean(jnp.abs(pred - true), axis=1), 0.0)
     return {
-        "nll_sum": loss * jnp.maximum(n_motion + n_action, 1),  # token_metrics' loss is the masked mean
-        "motion_correct": metrics["motion_accuracy"] * jnp.maximum(n_motion, 1),
-        "action_correct": metrics["action_accuracy"] * jnp.maximum(n_action, 1),
+        "nll_sum": loss * jnp.maximum(n_targets, 1),  # token_metrics' loss is the masked mean
+        "num_targets": n_targets.astype(jnp.float32),
+        "motion_correct": jnp.sum(correct & is_motion).astype(jnp.float32),
+        "action_correct": jnp.sum(correct & is_action).astype(jnp.float32),
         "num_motion_targets": n_motion.astype(jnp.float32),
         "num_action_targets": n_action.astype(jnp.float32),
         "action_l1_sum": jnp.sum(l1),
@@ -84,7 +91,7 @@ def batch_sums(model, batch: Batch, *, max_targets: int | None, table: Mapping[s
 
 def finish_metrics(sums: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
     """Means from the summed quantities (an accuracy over no targets is 0)."""
-    targets = sums["num_motion_targets"] + sums["num_action_targets"]
+    targets = sums["num_targets"]
     return {
         "loss": sums["nll_sum"] / jnp.maximum(targets, 1),
         "motion_accuracy": sums["motion_correct"] / jnp.maximum(sums["num_motion_targets"], 1),
