@@ -77,27 +77,37 @@ def restore(mgr: ocp.CheckpointManager, *, params_target: Any, state_target: Any
     """
     from motionvla_jax.data import checkpoint as data_checkpoint
 
-    steps = sorted(mgr.all_steps(), reverse=True) if step is None else [step]
-    if not steps:
-        raise CheckpointError(f"{mgr.directory}: no checkpoint to restore")
-    errors = []
-    for candidate in steps:
+    def attempt(candidate: int) -> dict:
         items = {PARAMS: ocp.args.StandardRestore(params_target), ASSETS: ocp.args.JsonRestore()}
         if state_target is not None:
             items[STATE] = ocp.args.StandardRestore(state_target)
         if iterator is not None:
             items[DATA] = data_checkpoint.restore_args(iterator)
+        restored = mgr.restore(candidate, args=ocp.args.Composite(**items))
+        return {PARAMS: restored[PARAMS], STATE: restored.get(STATE), ASSETS: restored[ASSETS]}
+
+    return newest_usable(mgr, step, attempt)
+
+
+def newest_usable(mgr: ocp.CheckpointManager, step: int | None, attempt):
+    """``(step, attempt(step))`` for ``step``, or else the newest step for which ``attempt`` succeeds; a step that
+    fails is logged with its path and the error, and the one before it is tried."""
+    steps = sorted(mgr.all_steps(), reverse=True) if step is None else [step]
+    if not steps:
+        raise CheckpointError(f"{mgr.directory}: no checkpoint to restore")
+    errors = []
+    for candidate in steps:
         try:
-            restored = mgr.restore(candidate, args=ocp.args.Composite(**items))
+            result = attempt(candidate)
         except Exception as err:  # orbax/tensorstore raise many types for damaged files; report and fall back
-            message = f"{mgr.directory}/{candidate}: checkpoint cannot be restored ({type(err).__name__}: " \
-                      f"{str(err).splitlines()[0][:300] if str(err) else ''})"
+            first = str(err).splitlines()[0][:300] if str(err) else ""
+            message = f"{mgr.directory}/{candidate}: checkpoint cannot be restored ({type(err).__name__}: {first})"
             logger.error("%s; trying an older one", message)
             errors.append(message)
             continue
         if errors:
             logger.warning("restored step %d after %d damaged newer checkpoint(s)", candidate, len(errors))
-        return candidate, {PARAMS: restored[PARAMS], STATE: restored.get(STATE), ASSETS: restored[ASSETS]}
+        return candidate, result
     raise CheckpointError("no checkpoint could be restored: " + "; ".join(errors))
 
 
@@ -135,30 +145,20 @@ def load_inference(path: str | os.PathLike, *, step: int | None = None, mesh=Non
     newest step that cannot be read is logged and the one before it is used (unless a step was named).
     """
     workdir, step = locate(path, step)
+
+    def attempt(candidate: int):
+        assets = mgr.restore(candidate, args=ocp.args.Composite(**{ASSETS: ocp.args.JsonRestore()}))[ASSETS]
+        config = TrainConfig.from_dict(assets["config"], source=f"{checkpoint_dir(workdir)}/{candidate}/{ASSETS}")
+        graphdef, state, target = _inference_target(config, mesh)
+        params = mgr.restore(candidate, args=ocp.args.Composite(**{PARAMS: ocp.args.StandardRestore(target)}))
+        nnx.replace_by_pure_dict(state, params[PARAMS])
+        return config, nnx.merge(graphdef, state), assets
+
     with manager(workdir, read_only=True) as mgr:
-        steps = sorted(mgr.all_steps(), reverse=True) if step is None else [step]
-        if not steps:
-            raise CheckpointError(f"{checkpoint_dir(workdir)}: no checkpoint")
-        errors = []
-        for candidate in steps:
-            try:
-                assets = mgr.restore(candidate, args=ocp.args.Composite(**{ASSETS: ocp.args.JsonRestore()}))[ASSETS]
-                config = TrainConfig.from_dict(assets["config"],
-                                               source=f"{checkpoint_dir(workdir)}/{candidate}/{ASSETS}")
-                graphdef, state, target = _inference_target(config, mesh)
-                restored = mgr.restore(candidate, args=ocp.args.Composite(**{PARAMS: ocp.args.StandardRestore(target)}))
-            except Exception as err:  # orbax/tensorstore raise many types for damaged files; report and fall back
-                message = f"{checkpoint_dir(workdir)}/{candidate}: checkpoint cannot be restored " \
-                          f"({type(err).__name__}: {str(err).splitlines()[0][:300] if str(err) else ''})"
-                logger.error("%s; trying an older one", message)
-                errors.append(message)
-                continue
-            nnx.replace_by_pure_dict(state, restored[PARAMS])
-            return InferenceCheckpoint(config=config, model=nnx.merge(graphdef, state),
-                                       statistics=dict(assets["dataset_statistics"]),
-                                       tokenizer=dict(assets.get("tokenizer", {})), step=int(candidate),
-                                       path=str(checkpoint_dir(workdir) / str(candidate)))
-    raise CheckpointError("no checkpoint could be restored: " + "; ".join(errors))
+        found, (config, model, assets) = newest_usable(mgr, step, attempt)
+    return InferenceCheckpoint(config=config, model=model, statistics=dict(assets["dataset_statistics"]),
+                               tokenizer=dict(assets.get("tokenizer", {})), step=int(found),
+                               path=str(checkpoint_dir(workdir) / str(found)))
 
 
 def _inference_target(config: TrainConfig, mesh):
