@@ -245,12 +245,14 @@ def suite_tasks(suite_name: str) -> list[tuple[int, str, str]]:
 
 
 def evaluate(policy_for_suite: Callable[[str], PolicyLike], config: LiberoConfig, out_dir: str, *,
-             label: str = "policy", progress: bool = True, on_step: StepHook | None = None) -> dict:
+             label: str = "policy", progress: bool = True, on_step: StepHook | None = None,
+             policy_id: Mapping[str, Any] | None = None) -> dict:
     """Runs the configured suites / tasks / trials and writes the result files; returns the results dict.
 
     ``policy_for_suite(suite)`` gives the policy to use for a suite (a server connection, or an in-process policy
     built with that suite's ``unnorm_key``); it is called after the suite's first environment is built, so a server
-    that is still compiling and the simulator start-up overlap.
+    that is still compiling and the simulator start-up overlap. ``policy_id`` (checkpoint, server, unnorm key) is
+    stored with the run, so resuming an ``--out`` with another policy is refused instead of mixing two models.
     """
     from tqdm.auto import tqdm
 
@@ -261,7 +263,7 @@ def evaluate(policy_for_suite: Callable[[str], PolicyLike], config: LiberoConfig
         if config.tasks is not None and len(plan[s]) != len(config.tasks):
             raise EvalError(f"{s}: tasks {sorted(set(config.tasks) - {t[0] for t in plan[s]})} do not exist "
                             f"(the suite has {len(suite_tasks(s))})")
-    log = R.EpisodeLog(out, {"benchmark": "libero", "config": config.to_json()})
+    log = R.EpisodeLog(out, {"benchmark": "libero", "config": config.to_json(), "policy": dict(policy_id or {})})
     done = log.done
     total = sum(len(tasks) for tasks in plan.values()) * config.trials
     metadata_seen: dict[str, Any] = {}

@@ -137,7 +137,10 @@ class EpisodeLog:
         run_file = out / "run.json"
         settings = json.loads(json.dumps(settings))
         if run_file.exists():
-            previous = json.loads(run_file.read_text())
+            try:
+                previous = json.loads(run_file.read_text())
+            except (OSError, ValueError) as err:
+                raise EvalError(f"{run_file}: unreadable run settings ({err}); use a new --out") from None
             if previous != settings:
                 changed = sorted(k for k in set(previous) | set(settings) if previous.get(k) != settings.get(k))
                 inner = previous.get("config", {}), settings.get("config", {})

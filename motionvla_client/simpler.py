@@ -5,7 +5,8 @@ it, its conversions are unit-tested here, and ``evaluate`` runs where ``simpler_
 The protocol:
 - the 4 WidowX tasks of ``simpler_env`` with their instructions and step limits (gym ``max_episode_steps``: 60, 60,
   60, 120), built by ``simpler_env.make(task)`` (prepackaged visual-matching config: control at 5 Hz, the real-image
-  overlay on ``3rd_view_camera``); the episode ends when the env terminates (= success) or truncates at the limit;
+  overlay on ``3rd_view_camera``); the episode runs to the step limit and succeeds if its last step is terminated
+  (SimplerEnv's ``run_maniskill2_eval_single_episode`` scores ``done`` at the final step);
 - 24 object configurations per task, ``reset(options={"obj_init_options": {"episode_id": k}})`` for k = 0..23, as
   SimplerEnv's official Bridge script (``--obj-episode-range 0 24``);
 - the image from ``get_image_from_maniskill2_obs_dict``, one JPEG round trip and a Lanczos resize to 128 px (MiniVLA's
@@ -144,7 +145,9 @@ class EpisodeOutcome:
 def run_episode(env: Any, get_image: Callable[[Any, Any], np.ndarray], policy: PolicyLike, episode_id: int, *,
                 max_steps: int, jpeg: bool = True, downscale: int | None = BRIDGE_IMAGE_SIZE,
                 record: bool = False) -> EpisodeOutcome:
-    """One episode: reset to object configuration ``episode_id``, act until terminated (success) or truncated."""
+    """One episode: reset to object configuration ``episode_id``, act until the step limit (truncated); success is
+    the last step's ``terminated``, as SimplerEnv's own evaluator scores it (a success that is undone later, e.g. an
+    object that slides off the plate, does not count)."""
     start = time.monotonic()
     obs, _ = env.reset(options={"obj_init_options": {"episode_id": episode_id}})
     instruction = env.get_language_instruction()
@@ -152,7 +155,7 @@ def run_episode(env: Any, get_image: Callable[[Any, Any], np.ndarray], policy: P
     frames: list[np.ndarray] = []
     success = truncated = False
     steps = 0
-    while not (success or truncated) and steps < max_steps:
+    while not truncated and steps < max_steps:
         frame = get_image(env, obs)
         reply = policy.infer(policy_image(frame, jpeg=jpeg, downscale=downscale), instruction)
         motions.append(reply.motion)
@@ -183,7 +186,7 @@ def simulator_versions() -> dict:
 
 
 def evaluate(policy: PolicyLike, config: SimplerConfig, out_dir: str, *, label: str = "policy",
-             progress: bool = True) -> dict:
+             progress: bool = True, policy_id: Mapping[str, Any] | None = None) -> dict:
     """Runs the configured tasks / object episodes and writes the result files; returns the results dict."""
     from tqdm.auto import tqdm
 
@@ -192,7 +195,7 @@ def evaluate(policy: PolicyLike, config: SimplerConfig, out_dir: str, *, label: 
         check_unnorm_key(policy.metadata, getattr(policy, "address", "policy"))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    log = R.EpisodeLog(out, {"benchmark": "simpler", "config": config.to_json()})
+    log = R.EpisodeLog(out, {"benchmark": "simpler", "config": config.to_json(), "policy": dict(policy_id or {})})
     episode_ids = range(config.first_episode, config.first_episode + config.episodes)
     total = len(config.tasks) * config.episodes
     bar = tqdm(total=total, initial=len(log.done), desc="SimplerEnv episodes", unit="ep", disable=not progress)

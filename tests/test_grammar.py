@@ -185,3 +185,31 @@ def test_sampling_follows_the_machine_and_bad_tables_are_refused(model):
         generate(model, embeds, valid, max_new_tokens=6, fsm=fsm, start_states=np.array([0, 3, 0]))
     with pytest.raises(GenerateInputError, match="only one"):
         generate(model, embeds, valid, max_new_tokens=6, fsm=fsm, eos_id=3)
+
+
+def test_a_forced_run_into_the_final_state_stops_there():
+    """A run of forced ids that ends in the final state is not taken as a chain (no id is chosen past the end)."""
+    import jax.numpy as jnp
+    import numpy as np
+    from flax import nnx
+
+    from motionvla_jax.models.generate import TokenFSM, generate
+    from motionvla_jax.models.qwen2 import Qwen2, QwenConfig
+
+    vocab = np.array([5, 7, 8])
+    allowed = np.zeros((4, 3), bool)
+    next_state = np.zeros((4, 3), np.int32)
+    allowed[0, 0], next_state[0, 0] = True, 1  # 5 -> state 1 (not forced: the start)
+    allowed[1, 1], next_state[1, 1] = True, 2  # 7 forced
+    allowed[2, 2], next_state[2, 2] = True, 3  # 8 forced -> final
+    allowed[0, 1], next_state[0, 1] = True, 3
+    final = np.array([False, False, False, True])
+    fsm = TokenFSM.from_numpy(vocab, allowed, next_state, final, chain_width=2)
+    model = Qwen2(QwenConfig.preset("tiny"), rngs=nnx.Rngs(0))
+    embeds = model.embed(jnp.array([[1, 2, 3]]))
+    # From state 1 the run 7, 8 is forced and ends in the final state.
+    out = generate(model, embeds, jnp.ones((1, 3), bool), max_new_tokens=8, fsm=fsm, start_states=np.array([1]))
+    tokens = np.asarray(out.tokens)[0]
+    n = int(np.asarray(out.num_tokens)[0])
+    assert bool(np.asarray(out.finished)[0])
+    assert tokens[:n].tolist() == [7, 8] and (tokens[n:] == -1).all(), tokens

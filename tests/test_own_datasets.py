@@ -54,7 +54,7 @@ def data_dir(tmp_path_factory):
 def test_declared_rlds_dataset_standardizes_like_a_per_step_reference(data_dir):
     root, truth = data_dir
     spec = registry.get(NAME, root)
-    assert spec.fps == 10 and spec.source_format == "rlds" and spec.motion_signal == "states"
+    assert spec.fps == 10 and spec.source_format == "rlds" and spec.motion_signal == "actions"  # states: opt in
     source = sources.open_dataset(NAME, root)
     assert len(source) == 3
     for (action, state), episode in zip(truth, (source[i] for i in range(3))):
@@ -173,3 +173,9 @@ def test_state_takes_no_action_keys_and_the_action_needs_a_gripper_index():
     assert info.value.problems == [
         "x.json: action.gripper_at: must be a non-negative integer index, got None",
         "x.json: state.gripper: unknown key (known: key, position_at, rotation, rotation_at)"]
+
+
+def test_the_path_labeler_is_opted_into_and_needs_a_state():
+    with pytest.raises(declared.DeclarationError, match="motion_signal: 'states' needs a 'state'"):
+        declared.parse({"name": "p", "fps": 5, "image_key": "i", "motion_signal": "states",
+                        "action": {"key": "a"}}, "p.json")

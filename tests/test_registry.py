@@ -49,8 +49,8 @@ def test_spec_validates():
 def binarize_reference(g):
     out = []
     for t in range(len(g)):
-        # the value of the first decided step at or after t; the last step's open flag if none
-        value = float(g[-1] > 0.95)
+        # the value of the first decided step at or after t; the raw last value if none (OpenVLA's scan carry)
+        value = float(g[-1])
         for u in range(t, len(g)):
             if g[u] > 0.95 or g[u] < 0.05:
                 value = float(g[u] > 0.95)
@@ -90,7 +90,8 @@ def test_rel2abs_matches_reference(g):
 
 
 def test_gripper_worked_examples():
-    np.testing.assert_array_equal(tr.binarize_gripper(np.array([1.0, 0.5, 0.0, 0.3, 1.0, 0.6])), [1, 0, 0, 1, 1, 0])
+    np.testing.assert_array_equal(tr.binarize_gripper(np.array([1.0, 0.5, 0.0, 0.3, 1.0, 0.6])),
+                                  np.array([1, 0, 0, 1, 1, 0.6], np.float32))
     np.testing.assert_array_equal(tr.rel2abs_gripper(np.array([0.0, 1.0, 0.0, -1.0, 0.0])), [1, 0, 0, 1, 1])
     np.testing.assert_array_equal(tr.rel2abs_gripper(np.array([0.0, -1.0, 0.0])), [0, 1, 1])
     np.testing.assert_array_equal(tr.rel2abs_gripper(np.zeros(3)), [1, 1, 1])

@@ -146,3 +146,13 @@ def test_sweep_dry_run_prints_one_launch_per_size(capsys, tmp_path):
     code, _, err = _run_cli(["sweep", "{size}-finetune-libero_spatial", "--root", str(tmp_path), "--dry-run", "--",
                              "--optim.lr", "-1"], capsys)
     assert code != 0 and "optim.lr" in err
+
+
+def test_building_every_command_group_imports_no_jax():
+    import subprocess
+    import sys
+
+    code = ("import sys, motionvla_jax.cli as c; c.build_parser(); "
+            "print(sorted(m for m in ('jax', 'flax', 'torch', 'tensorflow', 'transformers') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "[]", out.stdout + out.stderr

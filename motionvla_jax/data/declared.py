@@ -241,9 +241,13 @@ def parse(declaration: Mapping[str, Any], file: str | os.PathLike, *, expected_n
         state = _layout(problems, f"{f}: state", declaration["state"], is_action=False)
     if encoding == "absolute" and declaration.get("state") is None:
         problems.append(f"{f}: action.encoding: 'absolute' targets need a 'state' (the delta is target - state)")
-    signal = declaration.get("motion_signal", "states" if declaration.get("state") is not None else "actions")
+    # The path labeler's speed floors are in m/s and rad/s: a declaration opts in to it (its state in metres and
+    # radians) rather than getting it by default with units nobody stated.
+    signal = declaration.get("motion_signal", "actions")
     if signal not in ("states", "actions"):
         problems.append(f"{f}: motion_signal: 'states' or 'actions', got {signal!r}")
+    elif signal == "states" and declaration.get("state") is None:
+        problems.append(f"{f}: motion_signal: 'states' needs a 'state' (the end-effector path to label)")
     if problems:
         raise DeclarationError(problems)
     text = json.dumps(declaration, sort_keys=True)

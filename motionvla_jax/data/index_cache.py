@@ -31,7 +31,7 @@ def cache_file(source, split: str, signal_code: tuple) -> Path | None:
         return None
     path = Path(source.raw.path)
     digest = cache.key(CACHE_VERSION, stats.statistics_key(path, source.spec, split),
-                       *(inspect.getsource(fn) for fn in signal_code))
+                       *(part if isinstance(part, str) else inspect.getsource(part) for part in signal_code))
     return cache.location(path, f"motionvla_index_{digest[:32]}.npz")
 
 

@@ -61,16 +61,12 @@ def motion_signal(episode: StandardEpisode, signal: str = "states") -> np.ndarra
     return episode.actions
 
 
-def _reads_actions() -> None:
-    """Part of the index-cache key of datasets labelled from their actions (the cached q01/q99 differ)."""
-
-
 def motion_signal_code(signal: str) -> tuple:
-    """The functions whose source text keys the index cache, which holds the q01/q99 of the labeler's input."""
-    from motionvla_jax.motion.rotation import rotation_steps
+    """What keys the index cache, which holds the q01/q99 of the labeler's input: which signal, and the source of
+    the code that computes it and its quantiles (strings are used as they are, functions and modules by source)."""
+    from motionvla_jax.motion import normalize, rotation
 
-    code = (motion_signal, motion.from_states, motion.state_signal, rotation_steps)
-    return code + ((_reads_actions,) if signal == "actions" else ())
+    return (f"signal={signal}", motion_signal, motion.from_states, motion.state_signal, rotation, normalize)
 
 
 def episode_motion_codes(episode: StandardEpisode, plan: DatasetPlan, config: PipelineConfig) -> np.ndarray:

@@ -80,9 +80,17 @@ class DatasetSpec:
 
     def source_fingerprint(self) -> str:
         """Source text of the standardization (function + shared helpers), part of the statistics cache key."""
+        import sys
+
         fn = self.standardize_fn
-        fn_source = inspect.getsource(fn if inspect.isfunction(fn) else type(fn))  # declared: a picklable object
-        return fn_source + inspect.getsource(tr) + inspect.getsource(StepTable) + self.fingerprint
+        # A declared dataset's standardization is a picklable object whose behaviour lives in its whole module.
+        fn_source = inspect.getsource(fn) if inspect.isfunction(fn) else inspect.getsource(inspect.getmodule(type(fn)))
+        parts = [fn_source, inspect.getsource(tr), inspect.getsource(sys.modules[StepTable.__module__])]
+        if self.source_format == "lerobot":
+            from motionvla_jax.data import lerobot
+
+            parts.append(inspect.getsource(lerobot))
+        return "".join(parts) + self.fingerprint
 
 
 ALL = slice(None)
@@ -172,10 +180,6 @@ def standardize_bridge_orig(steps: StepTable) -> Standardized:
     if len(a) < 2:
         return Standardized(np.zeros((0, 7), np.float32), None, slice(1, 1))
     gripper = tr.binarize_gripper(a[:, 6])
-    # OpenVLA's binarize_gripper_actions scans backwards from the raw last value, so in-between values after the
-    # last decided step keep it (binarize_gripper alone would make them 0, "closed").
-    decided = np.flatnonzero((a[:, 6] > 0.95) | (a[:, 6] < 0.05))
-    gripper[(decided[-1] + 1) if decided.size else 0:] = a[-1, 6]
     actions = _cat(state[1:, :6] - state[:-1, :6], gripper[:-1])
     return Standardized(actions, _state(state[:-1, :3], state[:-1, 3:6], actions), slice(1, len(steps) - 1))
 

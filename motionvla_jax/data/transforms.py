@@ -19,14 +19,14 @@ def invert_gripper(gripper: np.ndarray) -> np.ndarray:
 def binarize_gripper(gripper: np.ndarray, open_above: float = 0.95, closed_below: float = 0.05) -> np.ndarray:
     """Absolute continuous gripper -> {0, 1}. An in-between value takes the value of the next decided step.
 
-    Scans backwards like OpenVLA's ``binarize_gripper_actions``: the carry starts at the last step's open flag, so
-    trailing in-between values become 0 (closed).
+    Scans backwards like OpenVLA's ``binarize_gripper_actions``: the carry starts at the raw last value, so
+    in-between values after the last decided step keep that raw value.
     """
     gripper = np.asarray(gripper, dtype=np.float32)
     is_open = gripper > open_above
     decided = is_open | (gripper < closed_below)
     out = np.empty(gripper.shape, dtype=np.float32)
-    carry = np.float32(is_open[-1]) if gripper.size else np.float32(0)
+    carry = gripper[-1] if gripper.size else np.float32(0)
     for t in range(gripper.shape[0] - 1, -1, -1):
         if decided[t]:
             carry = np.float32(is_open[t])

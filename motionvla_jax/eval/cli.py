@@ -57,6 +57,14 @@ def register(subparsers) -> None:
     tab.set_defaults(func=_run_table)
 
 
+def _policy_id(args) -> dict:
+    """What identifies the evaluated policy in a run's settings (a resumed --out must hold the same policy)."""
+    from pathlib import Path
+
+    checkpoint = str(Path(args.checkpoint).resolve()) if args.checkpoint else None
+    return {"checkpoint": checkpoint, "server": args.server, "unnorm_key": args.unnorm_key}
+
+
 def _label(args) -> str:
     if args.label:
         return args.label
@@ -143,7 +151,7 @@ def _run_libero(args) -> int:
         policy_for_suite = _local_factory(args.checkpoint, args.unnorm_key, libero.unnorm_candidates,
                                           seed=config.seed)
     try:
-        summary = libero.evaluate(policy_for_suite, config, args.out, label=_label(args),
+        summary = libero.evaluate(policy_for_suite, config, args.out, label=_label(args), policy_id=_policy_id(args),
                                   progress=not args.no_progress)
     finally:
         for connection in connections:
@@ -167,7 +175,8 @@ def _run_simpler(args) -> int:
         policy = _local_factory(args.checkpoint, args.unnorm_key, lambda _: simpler.BRIDGE_UNNORM_KEYS,
                                 seed=0)("bridge")
     try:
-        summary = simpler.evaluate(policy, config, args.out, label=_label(args), progress=not args.no_progress)
+        summary = simpler.evaluate(policy, config, args.out, label=_label(args), progress=not args.no_progress,
+                                   policy_id=_policy_id(args))
     finally:
         policy.close()
     print(simpler.render_markdown(summary))

@@ -109,8 +109,11 @@ def _forced_chains(vocab, allowed, next_state, final, width: int | None = None):
     length = np.zeros(states, np.int32)
     end = np.arange(states, dtype=np.int32)
     for s, (ids, path) in enumerate(runs):
-        length[s] = min(len(ids), width)
-        if len(ids) >= width > 0:
+        # A chain is taken whole and then one more id is chosen at its end state: a run that reaches a final state
+        # within W ids is no chain (it would choose past the end); it is decoded step by step.
+        usable = len(ids) >= width > 0 and not final[path[width]]
+        length[s] = width if usable else min(len(ids), max(width - 1, 0))
+        if usable:
             tokens[s] = ids[:width]
             end[s] = path[width]
     return tokens, length, end

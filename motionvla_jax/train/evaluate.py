@@ -24,9 +24,10 @@ class HeldOutEvaluator:
         from motionvla_jax.data.pipeline import build_pipeline
 
         self.config = config
-        data = dataclasses.replace(config.data, datasets=tuple(datasets), split=config.eval.split, augment=False,
-                                   shuffle=False, num_epochs=None,
-                                   batch_size=config.batch_size // jax.process_count())
+        from motionvla_jax.train.loop import data_config
+
+        data = dataclasses.replace(data_config(config), datasets=tuple(datasets), split=config.eval.split,
+                                   augment=False, shuffle=False, num_epochs=None)
         try:
             self.pipeline = build_pipeline(data)
         except (ValueError, FileNotFoundError) as err:

@@ -1,8 +1,9 @@
 """The training loop: config -> mesh -> data -> sharded params -> jitted steps -> metrics and checkpoints.
 
 ``train(config, workdir)`` is the whole run, the same on one CPU and on a pod (every process calls it). A workdir
-that holds checkpoints resumes from the newest usable one, data iterator included, so the same command with a
-larger ``--steps`` continues the same curve. SIGTERM (preemption) finishes the current step, saves and returns.
+that holds checkpoints resumes from the newest usable one, data iterator included, so the same command continues
+the same curve (with a larger ``--steps`` too, under a constant schedule; a cosine schedule is stretched to the new
+length). SIGTERM (preemption) finishes the current step, saves and returns.
 """
 
 from __future__ import annotations
@@ -64,9 +65,13 @@ class _Preemption:
         if self._previous is not None:
             signal.signal(signal.SIGTERM, self._previous)
 
-    def agreed(self) -> bool:
+    def agreed(self, *, at_sync_point: bool) -> bool:
+        """Whether to save and stop now. One process decides alone at any step; several agree by a collective at
+        steps every process reaches together (logged steps), since the signal reaches hosts at different steps."""
         if jax.process_count() == 1:
             return self.requested
+        if not at_sync_point:
+            return False
         from jax.experimental import multihost_utils
 
         return bool(np.max(multihost_utils.process_allgather(np.int32(self.requested))))
@@ -79,12 +84,9 @@ def build_mesh(config: TrainConfig):
     return make_mesh(sizes, MESH_AXES)
 
 
-def data_config(config: TrainConfig, *, split: str | None = None, evaluation: bool = False):
+def data_config(config: TrainConfig):
     """The pipeline config of this process: the global batch split evenly over processes."""
-    data = dataclasses.replace(config.data, batch_size=config.batch_size // jax.process_count())
-    if evaluation:
-        data = dataclasses.replace(data, split=split or config.eval.split, augment=False, shuffle=False)
-    return data
+    return dataclasses.replace(config.data, batch_size=config.batch_size // jax.process_count())
 
 
 def tokenizer_facts(config: TrainConfig) -> dict[str, Any]:
@@ -156,14 +158,17 @@ def _load_hf(config, parts, trainable, rest, shardings):
 
 def _load_checkpoint_params(config, parts, shardings):
     """Params of another run (stage 1 for stage 2): every parameter must match this model's shapes."""
-    source = Path(config.init.checkpoint)
-    workdir, step = ckpt.locate(source, None)
-    full_target = _merge_dicts(st.abstract_tree(nnx.to_pure_dict(parts.trainable), shardings[0]),
-                               st.abstract_tree(nnx.to_pure_dict(parts.rest), shardings[1]))
+    workdir, step = ckpt.locate(Path(config.init.checkpoint), None)
     with ckpt.manager(workdir, read_only=True) as mgr:
-        step, restored = ckpt.restore(mgr, params_target=full_target, state_target=None, step=step)
+        step, restored = ckpt.restore(mgr, params_target=params_target(parts, shardings), state_target=None, step=step)
     logger.info("init: params of %s step %d (optimizer starts fresh)", workdir, step)
     return _split_like(restored[ckpt.PARAMS], nnx.to_pure_dict(parts.trainable), nnx.to_pure_dict(parts.rest))
+
+
+def params_target(parts: st.Parts, shardings: tuple[dict, dict]) -> dict:
+    """The abstract full params tree (trainable and the rest) with shardings: what a ``params`` item restores into."""
+    return _merge_dicts(st.abstract_tree(nnx.to_pure_dict(parts.trainable), shardings[0]),
+                        st.abstract_tree(nnx.to_pure_dict(parts.rest), shardings[1]))
 
 
 def _merge_dicts(a: dict, b: dict) -> dict:
@@ -177,6 +182,18 @@ def _split_like(full: dict, first: dict, second: dict) -> tuple[dict, dict]:
     def take(tree, shape):
         return {k: take(tree[k], v) if isinstance(v, dict) else tree[k] for k, v in shape.items()}
     return take(full, first), take(full, second)
+
+
+def _same_step_everywhere(step: int, workdir: Path) -> None:
+    """Every process must resume from the same step (one may have fallen back past a step others could read)."""
+    if jax.process_count() == 1:
+        return
+    from jax.experimental import multihost_utils
+
+    steps = np.asarray(multihost_utils.process_allgather(np.int32(step))).reshape(-1)
+    if len(set(steps.tolist())) > 1:
+        raise ckpt.CheckpointError(f"{workdir}: processes restored different steps {steps.tolist()} (a checkpoint "
+                                   f"is readable on some hosts only); fix or remove the newer step directories")
 
 
 class Trainer:
@@ -245,8 +262,7 @@ class Trainer:
                 "step": jax.ShapeDtypeStruct((), jnp.int32, sharding=self.replicated)}
 
     def params_target(self) -> dict:
-        return _merge_dicts(st.abstract_tree(self.abstract[0], self.shardings[0]),
-                            st.abstract_tree(self.abstract[1], self.shardings[1]))
+        return params_target(self.parts, self.shardings)
 
     def split_params(self, full: dict) -> tuple[dict, dict]:
         return _split_like(full, self.abstract[0], self.abstract[1])
@@ -259,6 +275,9 @@ def train(config: TrainConfig, workdir: str) -> TrainResult:
     from motionvla_jax.train.metrics import MetricsWriter, StepTimer
     from motionvla_jax.train.evaluate import HeldOutEvaluator
 
+    if "://" in str(workdir):
+        raise TrainConfigError(f"--workdir {workdir}: object-store URIs are not supported yet; use a directory every "
+                               f"process sees (NFS, a mounted bucket)")
     workdir_path = Path(workdir).absolute()
     mesh = build_mesh(config)  # validates the config against this machine before anything compiles
     if jax.process_index() == 0:
@@ -284,6 +303,7 @@ def train(config: TrainConfig, workdir: str) -> TrainResult:
     if mgr.latest_step() is not None:
         start, restored = ckpt.restore(mgr, params_target=trainer.params_target(),
                                        state_target=trainer.state_target(), iterator=iterator)
+        _same_step_everywhere(start, workdir_path)
         trainable, rest = trainer.split_params(restored[ckpt.PARAMS])
         opt_state = restored[ckpt.STATE]["opt_state"]
         logger.info("resumed %s at step %d", workdir_path, start)
@@ -323,8 +343,7 @@ def train(config: TrainConfig, workdir: str) -> TrainResult:
                         bar.set_postfix(loss=f"{values['loss']:.3f}", refresh=False)
                     if evaluator is not None and (step % config.eval.every == 0 or last):
                         writer.log(step, dict(evaluator.run(trainer, trainable, rest)), eval_row=True)
-                    preempt = preemption.agreed() if (step % config.log.every == 0 or preemption.requested) \
-                        else False
+                    preempt = preemption.agreed(at_sync_point=step % config.log.every == 0 or last)
                     if step % config.checkpoint.every == 0 or last or preempt:
                         ckpt.save(mgr, step, params=_merge_dicts(trainable, rest),
                                   state={"opt_state": opt_state, "step": jnp.asarray(step, jnp.int32)},

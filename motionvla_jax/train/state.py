@@ -116,6 +116,3 @@ def abstract_tree(tree: Any, shardings: Any) -> Any:
     """ShapeDtypeStructs with shardings, for AOT lowering and orbax restore targets."""
     return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), tree, shardings)
 
-
-def zeros_like_tree(tree: Any) -> Any:
-    return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), tree)
