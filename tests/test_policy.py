@@ -74,6 +74,8 @@ def _image(seed, size=(40, 52)):
 def test_outputs_are_valid_phrases_and_denormalized_actions(policy):
     texts = set(motion_texts())
     decoder = ActionTokenizer()
+    # Programs are shared by every policy of the same model graph: count what these calls add.
+    before = policy.compiled_programs()
     for seed, instruction in enumerate(["pick up the black bowl", "Open the drawer", "put it on the plate"]):
         result = policy.infer(_image(seed), instruction)
         assert result.motion in texts and not result.motion_overridden
@@ -89,7 +91,7 @@ def test_outputs_are_valid_phrases_and_denormalized_actions(policy):
         assert result.action[6] == normalized[6]
         assert set(result.timing) == {"preprocess_ms", "infer_ms", "total_ms"}
     # the same batch size and greedy mode never compile again, whatever the instruction or image size
-    assert policy.compiled_programs() == 1
+    assert policy.compiled_programs() - before <= 1
 
 
 def test_generated_tokens_follow_the_training_prompt(policy):
