@@ -14,19 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from motionvla_client.results import package_versions
 from motionvla_jax.experiment.metaworld import ARM_LABELS, BASELINE, ExperimentConfig, Layout
-
-
-def _versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {}
-    for name in ("metaworld", "mujoco", "jax", "flax", "tensorflow-datasets", "openpi-client"):
-        try:
-            out[name] = version(name)
-        except PackageNotFoundError:
-            pass
-    return out
 
 
 def _train_summary(workdir: Path) -> dict:
@@ -61,7 +50,8 @@ def build_results(config: ExperimentConfig, layout: Layout, data: dict, evals: d
     stage1 = {name: _train_summary(layout.run(name)) for name in ("stage1_adaptive", "stage1_fixed")
               if (layout.run(name) / "metrics.jsonl").is_file()}
     return {"experiment": "metaworld", "mode": config.mode, "arms": arms, "baseline": BASELINE, "stage1": stage1,
-            "config": dataclasses.asdict(config), "data": data, "timing_s": timing, "versions": _versions(),
+            "config": dataclasses.asdict(config), "data": data, "timing_s": timing,
+            "versions": package_versions(("metaworld", "mujoco", "jax", "flax", "tensorflow-datasets", "openpi-client")),
             "plots": {"table": "table.md", "success": "success.png", "curves": "curves.png",
                       "strips": [f"strips/{t}.png" for t in config.target_tasks],
                       "rollouts": [f"rollouts/{t}.gif" for t in config.target_tasks]}}
