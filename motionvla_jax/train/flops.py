@@ -51,25 +51,35 @@ def step_flops(config: TrainConfig) -> float:
     return 3 * (llm_forward + projector) + vision_factor * vision
 
 
-def measured_matmul_peak(size: int = 1024, seconds: float = 0.5) -> float:
-    """FLOP/s of a jitted float32 matmul on the default device (the stand-in peak on a CPU)."""
+def measured_matmul_peak(devices=None, size: int = 1024, seconds: float = 0.5) -> float:
+    """FLOP/s of jitted float32 matmuls, one per device of ``devices`` at once (default: the first device): the
+    stand-in peak on a CPU, where host-platform devices share the machine's cores."""
     import jax
     import jax.numpy as jnp
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-    a = jax.random.normal(jax.random.key(0), (size, size), jnp.float32)
-    f = jax.jit(lambda x: x @ x)
+    devices = list(devices) if devices is not None else jax.devices()[:1]
+    sharding = NamedSharding(Mesh(devices, ("d",)), PartitionSpec("d"))
+    a = jax.device_put(jax.random.normal(jax.random.key(0), (len(devices), size, size), jnp.float32), sharding)
+    f = jax.jit(lambda x: x @ x, out_shardings=sharding)
     f(a).block_until_ready()
     runs, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
         f(a).block_until_ready()
         runs += 1
-    return 2 * size**3 * runs / (time.perf_counter() - start)
+    return 2 * len(devices) * size**3 * runs / (time.perf_counter() - start)
 
 
-def device_peak_flops(device) -> tuple[float, str]:
-    """``(peak FLOP/s, where it came from)`` of one device: the vendor table, or a measured matmul on a CPU."""
+def peak_flops(devices) -> tuple[float, str]:
+    """``(peak FLOP/s of all ``devices`` together, where it came from)``: the vendor table per chip, or on a CPU a
+    matmul measured on every device at once (host devices share the cores, so their peaks do not add up)."""
+    device = devices[0]
     kind = getattr(device, "device_kind", "")
     for prefix, peak in sorted(PEAK_FLOPS.items(), key=lambda kv: -len(kv[0])):
         if kind.startswith(prefix):
-            return peak, f"{prefix} bf16 peak"
-    return measured_matmul_peak(), f"measured f32 matmul on {kind or device.platform}"
+            return peak * len(devices), f"{prefix} bf16 peak x {len(devices)}"
+    import jax
+
+    local = [d for d in devices if d.process_index == jax.process_index()]  # other hosts measure their own
+    peak = measured_matmul_peak(local) * len(devices) / len(local)
+    return peak, f"measured f32 matmuls on {len(local)} {kind or device.platform} device(s) per process"

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from motionvla_jax.train.config import TrainConfig
-from motionvla_jax.train.flops import device_peak_flops, step_flops
+from motionvla_jax.train.flops import peak_flops, step_flops
 
 logger = logging.getLogger(__name__)
 
@@ -73,10 +73,7 @@ class StepTimer:
     def __init__(self, config: TrainConfig, mesh):
         self.tokens_per_step = config.batch_size * (config.model.num_patches + config.data.seq_len)
         self.flops_per_step = step_flops(config)
-        devices = mesh.devices.flatten()
-        peak, self.peak_source = device_peak_flops(devices[0])
-        # Host-platform CPU devices share the machine's cores: the measured matmul rate is already the whole host's.
-        self.peak = peak if devices[0].platform == "cpu" else peak * len(devices)
+        self.peak, self.peak_source = peak_flops(list(mesh.devices.flatten()))
         self._last = time.perf_counter()
         self._steps = 0
         self._wait = 0.0
