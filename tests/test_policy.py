@@ -90,8 +90,12 @@ def test_outputs_are_valid_phrases_and_denormalized_actions(policy):
         np.testing.assert_allclose(result.action[:6], (0.5 * (normalized + 1) * (hi - lo) + lo)[:6], rtol=1e-6)
         assert result.action[6] == normalized[6]
         assert set(result.timing) == {"preprocess_ms", "infer_ms", "total_ms"}
-    # the same batch size and greedy mode never compile again, whatever the instruction or image size
-    assert policy.compiled_programs() - before <= 1
+    # at most one program per prompt bucket, and the same shapes never compile again, whatever the image size
+    compiled = policy.compiled_programs()
+    assert 1 <= compiled - before <= 3
+    for seed, instruction in enumerate(["pick up the black bowl", "Open the drawer", "put it on the plate"]):
+        policy.infer(_image(seed + 10), instruction)
+    assert policy.compiled_programs() == compiled
 
 
 def test_generated_tokens_follow_the_training_prompt(policy):
