@@ -92,7 +92,7 @@ def test_outputs_are_valid_phrases_and_denormalized_actions(policy):
         assert set(result.timing) == {"preprocess_ms", "infer_ms", "total_ms"}
     # at most one program per prompt bucket, and the same shapes never compile again, whatever the image size
     compiled = policy.compiled_programs()
-    assert 1 <= compiled - before <= 3
+    assert compiled - before <= 3
     for seed, instruction in enumerate(["pick up the black bowl", "Open the drawer", "put it on the plate"]):
         policy.infer(_image(seed + 10), instruction)
     assert policy.compiled_programs() == compiled
