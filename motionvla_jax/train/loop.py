@@ -311,9 +311,9 @@ def train(config: TrainConfig, workdir: str) -> TrainResult:
         trainable, rest = init_params(config, trainer.parts, trainer.shardings)
         opt_state = trainer.init_opt_state(trainable)
 
+    writer = MetricsWriter(workdir_path, config, process_index=jax.process_index())
+    timer = StepTimer(config, trainer.mesh)  # measures a CPU's matmul peak: outside the job's mesh context
     with jax.set_mesh(mesh):  # activation constraints (parallel.rules.constrain) read the mesh from here
-        writer = MetricsWriter(workdir_path, config, process_index=jax.process_index())
-        timer = StepTimer(config, trainer.mesh)
         dropped = jnp.zeros((), jnp.float32)
         step = start
         preempted = False
