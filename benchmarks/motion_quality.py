@@ -118,6 +118,10 @@ def physical_ablations(config: AdaptiveConfig) -> dict[str, AdaptiveConfig]:
         "gripper look-ahead only (0.45 s, no behind)": replace(config, gripper_s=0.45, gripper_behind_s=0.0),
         "last step not continued": replace(config, continue_last=False),
         "no speed floors (move_floor = angle_floor = None)": replace(config, move_floor=None, angle_floor=None),
+        "no drift window (drift_s = 0)": replace(config, drift_s=0.0),
+        "drift window on (drift_s = 1 s)": replace(config, drift_s=1.0),
+        "drift window not steady (drift_steady = 0)": replace(config, drift_steady=0.0),
+        "drift window not straight (drift_straight = 0)": replace(config, drift_straight=0.0),
         "the action defaults (AdaptiveConfig())": AdaptiveConfig(),
     }
 

@@ -19,7 +19,7 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from motionvla_jax.motion import AdaptiveConfig, FixedConfig, action_stats, label_batch  # noqa: E402
+from motionvla_jax.motion import STATE_CONFIG, AdaptiveConfig, FixedConfig, action_stats, label_batch  # noqa: E402
 from motionvla_jax.motion.reference import adaptive_reference, fixed_reference  # noqa: E402
 from motionvla_jax.motion.synthetic import Condition, make_dataset, pad_episodes  # noqa: E402
 
@@ -61,6 +61,10 @@ def main(argv: list[str] | None = None) -> int:
     rows = [
         ("adaptive", lambda: label_batch(actions, lengths, args.fps, q01, q99, config=adaptive),
          lambda: [adaptive_reference(e, args.fps, q01, q99, adaptive) for e in ref_eps]),
+        # The state preset (speed floors and the drift window) on the same rows: its numbers are not a path in
+        # metres, but every mechanism runs, which is what the timing is about.
+        ("states", lambda: label_batch(actions, lengths, args.fps, q01, q99, config=STATE_CONFIG),
+         lambda: [adaptive_reference(e, args.fps, q01, q99, STATE_CONFIG) for e in ref_eps]),
         ("fixed", lambda: label_batch(actions, lengths, args.fps, method="fixed", config=fixed),
          lambda: [fixed_reference(e, fixed) for e in ref_eps]),
     ]

@@ -2,6 +2,7 @@
 the last step) and a smoke run of the physical benchmark's annotator and scoring code."""
 
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -70,21 +71,57 @@ def test_last_step_continues_the_final_motion(method):
     assert codes_to_texts(label(signal, FPS, Q01 * 0.05, Q99 * 0.05, method=method, config=off))[-1] == "stop"
 
 
-@pytest.mark.parametrize("speed, moves", [(0.03, False), (0.2, True)])
-def test_state_speed_floor_is_in_metres_per_second(speed, moves):
-    """A path that only ever creeps at 3 cm/s is its own dataset's largest motion: the scale-free action defaults
-    call it a move, the state preset's 6 cm/s floor calls it stop; 20 cm/s is a move for both."""
-    steps = 60
-    pos = np.zeros((steps, 3))
-    pos[20:, 0] = np.arange(steps - 20) * speed / FPS  # still, then a steady push forward
+@pytest.mark.parametrize("speed, moves, drift_only", [(0.015, False, False), (0.03, True, True), (0.2, True, False)])
+def test_state_speed_floor_is_in_metres_per_second(speed, moves, drift_only):
+    """The state preset's gates are physical. After a fast move that sets the dataset's range, a steady creep to
+    the left at 1.5 cm/s is stop; at 3 cm/s (the guide: a drift of 2-3 cm/s held for about a second is motion)
+    it is below the 6 cm/s speed floor and a move by the drift window only; 20 cm/s is a move either way. Where
+    the creep is the dataset's largest motion, the scale-free action defaults call even 1.5 cm/s a move."""
+    steps = 120
+    step = np.zeros((steps, 3))
+    step[:20, 0] = 0.2 / FPS  # fast forward, then rest
+    step[40:110, 1] = speed / FPS  # then the creep
     actions = np.zeros((steps, 7))
     actions[:, 6] = 1.0
-    signal = state_signal(pos, actions, np.zeros((steps, 3)))
+    signal = state_signal(np.cumsum(step, axis=0), actions, np.zeros((steps, 3)))
     q01, q99 = action_stats(signal)
-    relative = codes_to_texts(label(signal, FPS, q01, q99, config=AdaptiveConfig()))
     physical = codes_to_texts(label(signal, FPS, q01, q99, config=default_config("states")))
-    assert relative[25:55] == ["move forward"] * 30
-    assert physical[25:55] == (["move forward"] if moves else ["stop"]) * 30
+    no_drift = codes_to_texts(label(signal, FPS, q01, q99, config=replace(default_config("states"), drift_s=0.0)))
+    assert physical[5:15] == no_drift[5:15] == ["move forward"] * 10
+    assert physical[50:100] == (["move left"] if moves else ["stop"]) * 50
+    assert no_drift[50:100] == (["stop"] if drift_only or not moves else ["move left"]) * 50
+    creep = signal[40:]  # the creep alone
+    relative = codes_to_texts(label(creep, FPS, *action_stats(creep), config=AdaptiveConfig()))
+    assert relative[10:60] == ["move left"] * 50
+
+
+def test_drift_window_is_steady_and_straight():
+    """The drift window names a slow steady drift in tremor, but not tremor alone, a pause before a fast move
+    (not steady), or a slow drift inside a sway (not straight)."""
+    rng = np.random.default_rng(0)
+    steps = 160
+    base = rng.normal(0.0, 0.0008, size=(steps, 3))  # tremor: 1.6 cm/s per axis of per-step jitter at 20 Hz
+    base[130:150, 2] += 0.3 / FPS  # a fast move up at the end sets the dataset's range
+    actions = np.zeros((steps, 7))
+    actions[:, 6] = 1.0
+
+    def texts(step_m: np.ndarray, config=default_config("states")) -> list[str]:
+        signal = state_signal(np.cumsum(step_m, axis=0), actions, np.zeros((steps, 3)))
+        return codes_to_texts(label(signal, FPS, *action_stats(signal), config=config))
+
+    drift = base.copy()
+    drift[20:80, 1] += 0.035 / FPS  # 3.5 cm/s to the left for 3 s
+    assert texts(drift)[30:70].count("move left") >= 32
+    assert texts(drift, replace(default_config("states"), drift_s=0.0))[30:70].count("move left") <= 4
+    assert texts(base)[:120].count("stop") >= 115
+    fast = base.copy()
+    fast[90:120, 0] += 0.3 / FPS  # rest, then 30 cm/s forward
+    assert set(texts(fast)[50:86]) == {"stop"}
+    zigzag = base.copy()  # 3 cm/s to the left while swaying 4.5 cm/s forward and back every 0.25 s
+    zigzag[20:80, 1] += 0.03 / FPS
+    zigzag[20:80, 0] += 0.045 / FPS * np.sign(np.sin((np.arange(60) + 0.5) * np.pi / 5))
+    assert texts(zigzag)[30:70].count("stop") >= 36
+    assert texts(zigzag, replace(default_config("states"), drift_straight=0.0))[30:70].count("move left") >= 36
 
 
 def test_default_configs_per_signal():

@@ -46,7 +46,9 @@ def adaptive_configs(draw):
         continue_last=draw(st.booleans()),
         move_floor=draw(st.sampled_from([None, 0.0, 0.5, 4.0])), angle_floor=draw(st.sampled_from([None, 1.0])),
         direction=draw(st.sampled_from(["forward", "backward"])),
-        normalization=draw(st.sampled_from(["group", "scale", "affine"])), clip=draw(st.sampled_from([0.5, 1.0])))
+        normalization=draw(st.sampled_from(["group", "scale", "affine"])), clip=draw(st.sampled_from([0.5, 1.0])),
+        drift_s=draw(st.sampled_from([0.0, m, m + 0.3, m + 1.0])), drift_share=draw(st.sampled_from([0.1, 0.35, 1.0])),
+        drift_straight=draw(st.sampled_from([0.0, 0.5, 0.9])), drift_steady=draw(st.sampled_from([0.0, 0.25, 0.6])))
 
 
 FPS = st.sampled_from([3.0, 5.0, 10.0, 15.0, 30.0])

@@ -9,6 +9,8 @@ penalty of 0.2 per unit of over-segmentation outside 0.8-1.3.
     .venv/bin/python benchmarks/motion_physical/tune.py [--trials 300] [--rounds 2]
     .venv/bin/python benchmarks/motion_physical/tune.py --signals states --from-defaults --floors --trials 400
         (the state preset, motion.STATE_CONFIG: the speed floors are searched too; state input only)
+    .venv/bin/python benchmarks/motion_physical/tune.py --signals states --from-defaults --floors --drift
+        (also the drift window: drift_s, drift_share, drift_straight, drift_steady)
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench  # noqa: E402
-from motionvla_jax.motion import AdaptiveConfig  # noqa: E402
+from motionvla_jax.motion import AdaptiveConfig, default_config  # noqa: E402
 
 SPACE = {  # field: (low, high, log-scale)
     "fast_s": (0.1, 0.5, False), "mid_s": (0.1, 0.8, False), "slow_s": (0.3, 2.0, False),
@@ -76,9 +78,11 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--data", default=str(bench.DATA))
     parser.add_argument("--from-defaults", action="store_true",
-                        help="start from AdaptiveConfig() instead of the original start point")
+                        help="start from the signal's defaults (default_config; AdaptiveConfig() for both signals) "
+                             "instead of the original start point")
     parser.add_argument("--floors", action="store_true",
                         help="also search the physical speed floors (state input only: run with --signals states)")
+    parser.add_argument("--drift", action="store_true", help="also search the drift window's fields")
 
     args = parser.parse_args(argv)
 
@@ -87,7 +91,15 @@ def main(argv=None) -> int:
     signals = tuple(args.signals.split(","))
     sources = bench.load("tune", Path(args.data))
     rng = np.random.default_rng(args.seed)
-    best_cfg = AdaptiveConfig() if args.from_defaults else make(START)
+    if args.from_defaults:
+        best_cfg = default_config(signals[0]) if len(signals) == 1 else AdaptiveConfig()
+    else:
+        best_cfg = make(START)
+    if args.drift:
+        SPACE.update(drift_s=(0.0, 2.0, False), drift_share=(0.1, 1.5, True), drift_straight=(0.0, 1.0, False),
+                     drift_steady=(0.0, 1.0, False))
+        if not best_cfg.drift_s:
+            best_cfg = dataclasses.replace(best_cfg, drift_s=1.0)
     if args.floors:
         SPACE.update(move_floor=(0.0, 0.2, False), angle_floor=(0.0, 1.0, False))
         best_cfg = dataclasses.replace(best_cfg, move_floor=best_cfg.move_floor or 0.05,
@@ -110,7 +122,8 @@ def main(argv=None) -> int:
             for factor in (0.0, 0.6, 0.8, 1.25, 1.6):
                 vals = values_of(best_cfg)
                 vals[k] = vals[k] * factor if vals[k] else 0.05
-                if factor == 0.0 and k not in ("beta", "gap_s", "delay_s", "smooth_s", "xyz_base", "angle_base"):
+                if factor == 0.0 and k not in ("beta", "gap_s", "delay_s", "smooth_s", "xyz_base", "angle_base",
+                                                "drift_s", "drift_straight", "drift_steady"):
                     continue
                 cfg = make(vals)
                 if cfg is None:

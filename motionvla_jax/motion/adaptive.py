@@ -10,7 +10,11 @@ yaw (each a 1-D group with T = angle_threshold). With u the normalized actions, 
   M_m     = |D_m| > T  and  min_{window m} |u_g| > 0
   M_s     = |D_s| > T  and  min_{window s} |u_g| > T / (2 W_s)
 A mid or slow window that fires moved at each of its steps and labels all of them (`extend`); a step takes the
-displacement of the fast window if it fired, else of the nearest mid window, else of the nearest slow window.
+displacement of the fast window if it fired, else of the nearest mid window, else of the nearest slow window,
+else (extension, `drift_s`) of the drift window centred on it, which fires for a slow move that is far enough,
+steady and straight (G_s: the slow window's gate, its speed floor included):
+  M_d     = |D_d| > share * G_s W_d / W_s  and  min_{mid windows in d} |D_m| >= steady (W_m / W_d) |D_d|
+            and  L1(D_d) >= straight * (W_d / W_m) * mean_{mid windows in d} L1(D_m).
 Dimension i then gets its word when |D_i| > T_i(t) = T_base_i + beta * mean_{tau window} |u_i| (eq. 1), and a
 position axis also needs at least `axis_share` of the displacement norm. Last, each of x, y, z, tilt and
 rotate takes the value that more than half of the steps t - h .. t + h carry, if one does.
@@ -67,6 +71,11 @@ class AdaptivePlan:
     base: np.ndarray  # [6] T_base_i of eq. 1
     beta: np.float32
     share2: np.float32  # axis_share^2
+    w_drift: int = 0  # drift window (0 = off); it marks the step w_drift // 2 after its start
+    gate2_drift: np.ndarray | None = None  # [4] (drift_share * gate_slow * W_d / W_s)^2
+    steady2: np.float32 = F32(0.0)  # (drift_steady * w_mid / w_drift)^2: |S_m|^2 >= steady2 * |S_d|^2
+    straight_net: np.float32 = F32(0.0)  # L1(S_d) * straight_net >= path * straight_path (path: sum of L1(S_m))
+    straight_path: np.float32 = F32(0.0)
 
     def span(self, w: int) -> np.float32:
         """W = w / fps: a window's length in seconds."""
@@ -75,7 +84,7 @@ class AdaptivePlan:
     @property
     def pad(self) -> int:
         """Zero rows between episodes in a chunk: no window reaches from one episode into the next."""
-        return max(self.w_slow, self.tau, 2 * self.half + 1, self.gap + 1, self.delay + 1)
+        return max(self.w_slow, self.tau, 2 * self.half + 1, self.gap + 1, self.delay + 1, self.w_drift)
 
 
 def adaptive_plan(config: AdaptiveConfig, fps: float, q01: np.ndarray, q99: np.ndarray) -> AdaptivePlan:
@@ -91,7 +100,15 @@ def adaptive_plan(config: AdaptiveConfig, fps: float, q01: np.ndarray, q99: np.n
         return np.maximum(gate, floor * (w / fps) * unit)
 
     gate_fast, gate_mid, gate_slow = 2.0 * floored(w_fast), floored(w_mid), floored(w_slow)
-    return AdaptivePlan(
+    w_drift = window_steps(config.drift_s, fps) if config.drift_s > 0 else 0
+    drift = {}
+    if w_drift:
+        n_sub = w_drift - w_mid + 1  # mid windows inside the drift window
+        gate_drift = config.drift_share * gate_slow * (w_drift / w_slow)  # a share of the slow gate's speed
+        drift = dict(w_drift=w_drift, gate2_drift=(gate_drift ** 2).astype(F32),
+                     steady2=F32((config.drift_steady * w_mid / w_drift) ** 2),
+                     straight_net=F32(n_sub * w_mid), straight_path=F32(config.drift_straight * w_drift))
+    return AdaptivePlan(**drift,
         fps=fps, w_fast=w_fast, w_mid=w_mid, w_slow=w_slow, tau=window_steps(config.tau_s, fps),
         w_grip=window_steps(config.gripper_s, fps), w_grip_behind=half_width_steps(config.gripper_behind_s, fps),
         half=half_width_steps(config.smooth_s, fps), gap=half_width_steps(config.gap_s, fps),
@@ -189,17 +206,19 @@ def _label_chunk(x: np.ndarray, lengths: np.ndarray, plan: AdaptivePlan, config:
         """Forward windows start at t; a backward window of t is the forward one of t - w + 1."""
         return window if forward else shift_steps(window, w - 1, fill)
 
-    # Displacements of a zero step and of the slow, mid and fast windows side by side (in rising priority):
-    # displacement column 1 + k * total + t is window k's at step t, and one gather picks each step's.
+    # Displacements of a zero step and of the (drift,) slow, mid and fast windows side by side (in rising
+    # priority): displacement column 1 + k * total + t is block k's at step t, and one gather picks each step's.
     windows = (plan.w_slow, plan.w_mid, plan.w_fast)
     gates = (plan.gate2_slow, plan.gate2_mid, plan.gate2_fast)
+    first = 1 if plan.w_drift else 0  # block of the slow window
+    blocks = first + 3
     sums = scratch.windows("u", u, np.add)
-    disp = scratch.get("disp", (6, 1 + 3 * total), F32)
+    disp = scratch.get("disp", (6, 1 + blocks * total), F32)
     disp[:, 0] = 0.0
     group = np.empty((4, total), dtype=F32)
     fired = []
     for k, (w, gate2) in enumerate(zip(windows, gates)):
-        d = disp[:, 1 + k * total:1 + (k + 1) * total]
+        d = disp[:, 1 + (first + k) * total:1 + (first + k + 1) * total]
         np.multiply(backward_shift(sums.window(w), w, 0.0), plan.span(w) / np.minimum(reach, F32(w)), out=d)
         m = group_sq(d, group, scratch.get("sq", d.shape, F32)) > gate2[:, None]
         m &= valid
@@ -215,11 +234,14 @@ def _label_chunk(x: np.ndarray, lengths: np.ndarray, plan: AdaptivePlan, config:
     # Which column each (group, step) uses: the largest of its candidates, 0 (the zero step) when none.
     # Candidate of window k: its own column if it fired; with `extend`, for mid and slow, the column of the
     # nearest firing window that spans the step. Columns grow with the step, so "latest" is a sliding max.
-    column_type = np.int16 if 1 + 3 * total < (1 << 15) else np.int32
+    column_type = np.int16 if 1 + blocks * total < (1 << 15) else np.int32
     step = np.arange(total, dtype=column_type)
     pick = np.zeros((4, total), dtype=column_type)
+    if plan.w_drift:
+        drift = _drift_fired(u, sums, remaining, body, plan, scratch, disp[:, 1:1 + total], valid)
+        np.maximum(pick, shift_steps(drift * (step + column_type(1)), plan.w_drift // 2, 0), out=pick)
     for k, w in enumerate(windows):
-        column = fired[k] * (step + column_type(1 + k * total))  # 0 where it did not fire
+        column = fired[k] * (step + column_type(1 + (first + k) * total))  # 0 where it did not fire
         if k < 2 and config.extend:
             if forward:  # the latest firing window that starts in t - w + 1 .. t
                 column = shift_steps(SlidingWindows(column, np.maximum).window(w), w - 1, 0)
@@ -294,6 +316,37 @@ def _label_chunk(x: np.ndarray, lengths: np.ndarray, plan: AdaptivePlan, config:
         out[j, lengths[j]:] = 0
     if config.continue_last:
         repeat_last_code(out, lengths)
+
+
+def _l1_groups(x: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """Pose planes x [6, N] -> out [4, N] L1 group sizes: (|x| + |y|) + |z|, |roll|, |pitch|, |yaw|."""
+    a = np.abs(x)
+    np.add(a[0], a[1], out=out[0])
+    out[0] += a[2]
+    out[1:] = a[3:]
+    return out
+
+
+def _drift_fired(u: np.ndarray, sums: SlidingWindows, remaining: np.ndarray, body, plan: AdaptivePlan,
+                 scratch: _Scratch, d: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """[4, N] bool: the drift window starting at t (forward, whatever the direction: it marks its centre) fires
+    for each group; writes its displacements into d [6, N]. The window must lie wholly inside the episode."""
+    total = u.shape[1]
+    w, wm = plan.w_drift, plan.w_mid
+    s_d = sums.window(w)
+    np.multiply(s_d, plan.span(w) / F32(w), out=d)
+    fired = group_sq(d, np.empty((4, total), F32), scratch.get("sq", d.shape, F32)) > plan.gate2_drift[:, None]
+    full = np.zeros(total, dtype=bool)
+    np.greater_equal(remaining, w, out=body(full))
+    fired &= full  # (remaining >= w: a real step)
+    s_m = sums.window(wm)
+    n_sub = w - wm + 1
+    sub2 = group_sq(s_m, np.empty((4, total), F32), scratch.get("sq", s_m.shape, F32))
+    net2 = group_sq(s_d, np.empty((4, total), F32), scratch.get("sq", s_d.shape, F32))
+    fired &= SlidingWindows(sub2, np.minimum).window(n_sub) >= net2 * plan.steady2  # steady
+    path = SlidingWindows(_l1_groups(s_m, np.empty((4, total), F32)), np.add).window(n_sub)
+    fired &= _l1_groups(s_d, np.empty((4, total), F32)) * plan.straight_net >= path * plan.straight_path  # straight
+    return fired
 
 
 def _majority(words: np.ndarray, half: int, remaining: np.ndarray, body) -> None:

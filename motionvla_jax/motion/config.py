@@ -66,6 +66,13 @@ class AdaptiveConfig:
       base-frame rotation axis; None = off): a window fires only if it also covers floor * its length in the
       input's own units. They break scale invariance on purpose (metres and radians are physical); never set
       them for action input, whose units are a dataset's convention (`STATE_CONFIG` sets them).
+    drift_s: the drift window (s; 0 = off), an extension for the guide's "slow but steady drift is motion": a
+      window of this length that lies wholly inside the episode marks the step at its centre as moving when
+      (1) its displacement exceeds drift_share times the slow window's gate scaled to its length (a share of
+      the slow gate's speed), (2) it is straight: its L1 displacement is at least drift_straight times the L1
+      path length of its mid windows, and (3) it is steady: no mid window inside it moves less than
+      drift_steady times the window's mean over a mid window. Its words come from its own displacement, and
+      only where no fast, mid or slow window gives the step a displacement. drift_s >= mid_s.
     """
 
     fast_s: float = 0.1
@@ -90,6 +97,10 @@ class AdaptiveConfig:
     continue_last: bool = True
     move_floor: float | None = None
     angle_floor: float | None = None
+    drift_s: float = 0.0
+    drift_share: float = 0.4
+    drift_straight: float = 0.75
+    drift_steady: float = 0.45
 
     def __post_init__(self) -> None:
         name = type(self).__name__
@@ -126,6 +137,13 @@ class AdaptiveConfig:
             _check(value is None or (math.isfinite(value) and value >= 0), name,
                    f"{field} must be None or >= 0 (m/s or rad/s of a state path), got {value!r}")
         _check(math.isfinite(self.clip) and self.clip > 0, name, f"clip must be > 0, got {self.clip!r}")
+        _check(math.isfinite(self.drift_s) and (self.drift_s == 0 or self.drift_s >= self.mid_s), name,
+               f"drift_s must be 0 (off) or >= mid_s ({self.mid_s}), got {self.drift_s!r}")
+        _check(math.isfinite(self.drift_share) and self.drift_share > 0, name,
+               f"drift_share must be > 0, got {self.drift_share!r}")
+        for field in ("drift_straight", "drift_steady"):
+            value = getattr(self, field)
+            _check(math.isfinite(value) and 0 <= value <= 1, name, f"{field} must be in [0, 1], got {value!r}")
 
 
 # The labeler's defaults for a realized end-effector path (state input: metres, and radians from eef_euler), chosen
@@ -134,7 +152,8 @@ class AdaptiveConfig:
 # physical, so the gates have speed floors: a window moves only at >= 6 cm/s of the hand (the guide's jitter
 # limit is about 1 cm per 0.2 s) and a rotation axis only at >= 0.2 rad/s (11.5 deg/s; the guide's rotation
 # needs about 5 deg/s held for 8-10 deg), whatever the dataset's range.
-STATE_CONFIG = AdaptiveConfig(move_threshold=0.1, angle_threshold=0.025, gap_s=0.0, move_floor=0.06, angle_floor=0.2)
+STATE_CONFIG = AdaptiveConfig(slow_s=0.45, move_threshold=0.1, angle_threshold=0.04, smooth_s=0.25, gap_s=0.0,
+                              move_floor=0.06, angle_floor=0.2, drift_s=1.0)
 
 
 def default_config(signal: str = "actions", *, euler: bool = True) -> AdaptiveConfig:

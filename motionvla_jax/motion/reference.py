@@ -62,6 +62,29 @@ def adaptive_reference(actions: np.ndarray, fps: float, q01, q99, config: Adapti
     mid = [fired(t, w_mid, plan.gate2_mid, [f32(0.0)] * 4) for t in range(steps)]
     slow = [fired(t, w_slow, plan.gate2_slow, plan.floor2) for t in range(steps)]
 
+    def l1(d) -> list:
+        """L1 group sizes in float32: (|x| + |y|) + |z|, |roll|, |pitch|, |yaw|."""
+        a = [abs(v) for v in d]
+        return [(a[0] + a[1]) + a[2], a[3], a[4], a[5]]
+
+    def raw_sum(t: int, w: int) -> list:
+        """Forward window sum of u over t .. t+w-1 (the drift test is forward in both directions)."""
+        return [f32(sum(float(u[s, i]) for s in range(t, min(t + w, steps)))) for i in range(6)]
+
+    def drift_fired(t: int) -> list[bool]:
+        """The drift window t .. t+w_d-1 (wholly inside the episode) moves, per group: far, steady and straight."""
+        w, wm = plan.w_drift, plan.w_mid
+        if not w or t < 0 or t + w > steps:
+            return [False] * 4
+        net = raw_sum(t, w)
+        far = _group_sq([v * (plan.span(w) / f32(w)) for v in net])
+        net2, net1 = _group_sq(net), l1(net)
+        subs = [raw_sum(s, wm) for s in range(t, t + w - wm + 1)]
+        sub2 = [_group_sq(m) for m in subs]
+        path = [f32(sum(float(l1(m)[g]) for m in subs)) for g in range(4)]
+        return [bool(far[g] > plan.gate2_drift[g]) and all(q[g] >= net2[g] * plan.steady2 for q in sub2)
+                and bool(net1[g] * plan.straight_net >= path[g] * plan.straight_path) for g in range(4)]
+
     def nearest(flags: list[list[bool]], s: int, g: int, w: int) -> int | None:
         """Start (forward) or end (backward) of the nearest window that fired and spans step s."""
         candidates = range(s, max(s - w, -1), -1) if direction == "forward" else range(s, min(s + w, steps))
@@ -84,6 +107,10 @@ def adaptive_reference(actions: np.ndarray, fps: float, q01, q99, config: Adapti
                     if t is not None:
                         d = disp(t, w)
                         break
+            if d is None and plan.w_drift:  # the drift window whose centre is s
+                t = s - plan.w_drift // 2
+                if drift_fired(t)[g]:
+                    d = [v * (plan.span(plan.w_drift) / f32(plan.w_drift)) for v in raw_sum(t, plan.w_drift)]
             if d is not None:
                 for i in range(6):
                     if group_of[i] == g:
