@@ -84,11 +84,15 @@ class Linear(nnx.Module):
             if use_bias
             else None
         )
+        self.lora: nnx.Module | None = nnx.data(None)  # a LoRA adapter (models.lora.attach) adds lora(x) to y
 
     def __call__(self, x: jax.Array) -> jax.Array:
-        y = linear_apply(x.astype(self.dtype), self.kernel[...].astype(self.dtype))
+        x = x.astype(self.dtype)
+        y = linear_apply(x, self.kernel[...].astype(self.dtype))
         if self.bias is not None:
             y = y + self.bias[...].astype(self.dtype)
+        if self.lora is not None:
+            y = y + self.lora(x).astype(self.dtype)
         return y
 
 

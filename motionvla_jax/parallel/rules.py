@@ -35,6 +35,7 @@ DEFAULT_RULES: Rules = (
     ("layers", None),
     ("norm", None),
     ("kv_length", None),
+    ("lora_rank", None),  # LoRA adapters (models.lora): A [.., embed, rank], B [.., rank, out]; the rank is tiny
 )
 
 

@@ -44,7 +44,7 @@ class AotReport:
         mesh = ",".join(f"{k}={v}" for k, v in self.mesh.items())
         return [
             f"{self.name} on {self.devices} devices (mesh {mesh}, {self.grad_accum} micro-batch(es) per step)",
-            f"  params {self.params / 1e9:.3f} B ({self.trainable / 1e9:.3f} B trainable)",
+            f"  params {self.params / 1e9:.3f} B ({self.trainable / 1e6:.1f} M trainable)",
             f"  per device: arguments {self.argument_gib:.2f} GiB, outputs {self.output_gib:.2f} GiB, "
             f"temporaries {self.temp_gib:.2f} GiB, donated {self.alias_gib:.2f} GiB -> peak {self.peak_gib:.2f} GiB",
             f"  step FLOPs {self.flops_per_step:.3e} (analytic, whole job)"

@@ -2,8 +2,10 @@
 
 One step directory ``WORKDIR/checkpoints/STEP`` holds four items:
 
-* ``params``: every model parameter as a pure dict (what inference loads; nothing else is needed);
-* ``state``: the optimizer state and the step (resuming also restores ``params``);
+* ``params``: every model parameter as a pure dict (what inference loads; nothing else is needed); a LoRA run
+  stores its base with the adapters merged into the kernels, so it loads like any other run;
+* ``state``: the optimizer state and the step (resuming also restores ``params``); a LoRA run's state also holds
+  its ``adapters`` (its only trained params; its frozen base is rebuilt from ``init`` on resume);
 * ``assets``: JSON with the resolved ``TrainConfig``, every dataset's statistics in the OpenVLA
   ``dataset_statistics.json`` shape, and the tokenizer facts;
 * ``data``: the grain iterator state of every process (one JSON file per process).
@@ -72,19 +74,22 @@ def restore(mgr: ocp.CheckpointManager, *, params_target: Any, state_target: Any
             step: int | None = None) -> tuple[int, dict]:
     """Restores the newest usable step (or ``step``): ``(step, {"params", "state", "assets"})``.
 
-    Targets are abstract trees (``jax.ShapeDtypeStruct`` with shardings); the iterator, when given, is restored in
+    ``params_target`` or ``state_target`` None leaves that item unread (None in the result). Targets are abstract trees (``jax.ShapeDtypeStruct`` with shardings); the iterator, when given, is restored in
     place. A damaged latest step is logged and the one before it tried, down to the oldest.
     """
     from motionvla_jax.data import checkpoint as data_checkpoint
 
     def attempt(candidate: int) -> dict:
-        items = {PARAMS: ocp.args.StandardRestore(params_target), ASSETS: ocp.args.JsonRestore()}
+        items = {ASSETS: ocp.args.JsonRestore()}
+        if params_target is not None:  # a LoRA run resumes its adapters from `state` and its base from `init`
+            items[PARAMS] = ocp.args.StandardRestore(params_target)
         if state_target is not None:
             items[STATE] = ocp.args.StandardRestore(state_target)
         if iterator is not None:
             items[DATA] = data_checkpoint.restore_args(iterator)
         restored = mgr.restore(candidate, args=ocp.args.Composite(**items))
-        return {PARAMS: restored[PARAMS], STATE: restored.get(STATE), ASSETS: restored[ASSETS]}
+        return {PARAMS: restored[PARAMS] if params_target is not None else None,
+                STATE: restored[STATE] if state_target is not None else None, ASSETS: restored[ASSETS]}
 
     return newest_usable(mgr, step, attempt)
 
@@ -109,6 +114,28 @@ def newest_usable(mgr: ocp.CheckpointManager, step: int | None, attempt):
             logger.warning("restored step %d after %d damaged newer checkpoint(s)", candidate, len(errors))
         return candidate, result
     raise CheckpointError("no checkpoint could be restored: " + "; ".join(errors))
+
+
+def base_statistics(path: str | os.PathLike, sources: Mapping[str, str]) -> dict[str, dict]:
+    """``{dataset: statistics entry}`` taken from the ``assets`` of the checkpoint at ``path`` (a workdir's newest
+    usable step, or a step directory): entry ``sources[dataset]`` of its ``dataset_statistics``. A name the base
+    checkpoint has no statistics for is one ``CheckpointError`` naming it and the checkpoint."""
+    workdir, step = locate(path, None)
+
+    def attempt(candidate: int) -> dict:
+        return mgr.restore(candidate, args=ocp.args.Composite(**{ASSETS: ocp.args.JsonRestore()}))[ASSETS]
+
+    with manager(workdir, read_only=True) as mgr:
+        found, assets = newest_usable(mgr, step, attempt)
+    table = dict(assets.get("dataset_statistics") or {})
+    where = checkpoint_dir(workdir) / str(found) / ASSETS
+    out = {}
+    for name, base in sources.items():
+        if base not in table:
+            raise CheckpointError(f"init.reuse_statistics: {where} has no statistics for dataset {base!r} (wanted for "
+                                  f"{name!r}; it has {sorted(table)})")
+        out[name] = table[base]
+    return out
 
 
 # --- inference ----------------------------------------------------------------------------------------------------

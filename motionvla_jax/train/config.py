@@ -180,6 +180,10 @@ class InitConfig:
     dino_dir: str | None = None  # DINOv2-with-registers HF directory
     siglip_dir: str | None = None  # SigLIP HF directory
     checkpoint: str | None = None  # a workdir (latest step) or a step directory WORKDIR/checkpoints/STEP
+    # Dataset statistics taken from the base checkpoint's assets instead of computed (openpi's habit when the
+    # embodiment is the same): "NAME" reuses the base's statistics of dataset NAME for NAME, "NAME=BASE" the base's
+    # statistics of BASE for this run's NAME, "*" every dataset of this run by its own name. kind='checkpoint' only.
+    reuse_statistics: tuple[str, ...] = ()
 
     def __post_init__(self):
         if self.kind not in INIT_KINDS:
@@ -190,6 +194,74 @@ class InitConfig:
             _fail("init.checkpoint", "kind='checkpoint' needs the path of the run to start from")
         if not 0 <= self.seed < 2**31:
             _fail("init.seed", f"must be in [0, 2**31), got {self.seed}")
+        object.__setattr__(self, "reuse_statistics", tuple(self.reuse_statistics))
+        if self.reuse_statistics and self.kind != "checkpoint":
+            _fail("init.reuse_statistics", f"statistics come from a base checkpoint: needs init.kind='checkpoint', "
+                                           f"got {self.kind!r}")
+        for entry in self.reuse_statistics:
+            name, _, base = entry.partition("=")
+            if not isinstance(entry, str) or not name.strip() or (entry.count("=") and not base.strip()) \
+                    or entry.count("=") > 1 or (name.strip() == "*" and "=" in entry):
+                _fail("init.reuse_statistics", f"entries are NAME, NAME=BASE_NAME or *, got {entry!r}")
+
+    def statistics_sources(self, datasets: tuple[str, ...]) -> dict[str, str]:
+        """``{dataset of this run: dataset of the base checkpoint}`` whose statistics are reused."""
+        out: dict[str, str] = {}
+        for entry in self.reuse_statistics:
+            if entry.strip() == "*":
+                out.update({name: name for name in datasets})
+            else:
+                name, _, base = entry.partition("=")
+                out[name.strip()] = base.strip() or name.strip()
+        return out
+
+
+@dataclasses.dataclass(frozen=True)
+class LoraConfig:
+    """LoRA adapters (``models.lora``, Flax NNX's ``nnx.LoRA``) on the LLM's attention and MLP projections and,
+    with ``projector`` in ``modules``, the vision projector. With ``enabled`` only the adapters train (and have
+    optimizer state); everything else is frozen and may be stored in bf16 (``model.*.param_dtype``)."""
+
+    enabled: bool = False
+    rank: int = 16
+    alpha: float = 16.0  # the adapter output is scaled by alpha / rank
+    dropout: float = 0.0  # on the adapter input, train steps only
+    modules: tuple[str, ...] = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
+    param_dtype: str = "float32"  # the adapters' own dtype (and their AdamW moments')
+
+    def __post_init__(self):
+        from motionvla_jax.models.config_base import DTYPES
+        from motionvla_jax.models.lora import MODULES
+
+        if not isinstance(self.enabled, bool):
+            _fail("lora.enabled", f"must be true or false, got {self.enabled!r}")
+        if isinstance(self.rank, bool) or not isinstance(self.rank, int) or self.rank < 1:
+            _fail("lora.rank", f"must be an integer >= 1, got {self.rank!r}")
+        if not self.alpha > 0:
+            _fail("lora.alpha", f"must be > 0, got {self.alpha}")
+        if not 0.0 <= self.dropout < 1.0:
+            _fail("lora.dropout", f"must be in [0, 1), got {self.dropout}")
+        object.__setattr__(self, "modules", tuple(self.modules))
+        unknown = [m for m in self.modules if m not in MODULES]
+        if unknown:
+            _fail("lora.modules", f"{unknown} are not among {list(MODULES)}")
+        if not self.modules or len(set(self.modules)) != len(self.modules):
+            _fail("lora.modules", f"must name each adapted module once, got {list(self.modules)}")
+        if self.param_dtype not in DTYPES:
+            _fail("lora.param_dtype", f"must be one of {sorted(DTYPES)}, got {self.param_dtype!r}")
+
+    def layer_dims(self, model: VLAConfig) -> dict[str, tuple[int, int]]:
+        """``(in, out)`` features of every adapted layer kind of ``model``."""
+        llm = model.llm
+        q, kv = llm.heads * llm.head_dim, llm.kv_heads * llm.head_dim
+        dims = {"q_proj": (llm.hidden, q), "k_proj": (llm.hidden, kv), "v_proj": (llm.hidden, kv),
+                "o_proj": (q, llm.hidden), "gate_proj": (llm.hidden, llm.mlp), "up_proj": (llm.hidden, llm.mlp),
+                "down_proj": (llm.mlp, llm.hidden)}
+        width = model.vision_width
+        dims.update({"projector.fc1": (width, 4 * width), "projector.fc2": (4 * width, llm.hidden),
+                     "projector.fc3": (llm.hidden, llm.hidden)})
+        chosen = set(self.modules)
+        return {k: v for k, v in dims.items() if k.split(".")[0] in chosen}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -215,12 +287,14 @@ class TrainConfig:
     log: LogConfig = LogConfig()
     eval: EvalConfig = EvalConfig()
     init: InitConfig = InitConfig()
+    lora: LoraConfig = LoraConfig()
 
     def __post_init__(self):
         if not self.name or not re.fullmatch(r"[A-Za-z0-9_.+-]+", self.name):
             _fail("name", f"must be a non-empty name of letters, digits and _.+-, got {self.name!r}")
         parts = (("model", VLAConfig), ("data", PipelineConfig), ("optim", OptimConfig), ("mesh", MeshConfig),
-                 ("checkpoint", CheckpointConfig), ("log", LogConfig), ("eval", EvalConfig), ("init", InitConfig))
+                 ("checkpoint", CheckpointConfig), ("log", LogConfig), ("eval", EvalConfig), ("init", InitConfig),
+                 ("lora", LoraConfig))
         for field, kind in parts:
             if not isinstance(getattr(self, field), kind):
                 _fail(field, f"must be a {kind.__name__}, got {type(getattr(self, field)).__name__}")
@@ -245,6 +319,21 @@ class TrainConfig:
             _fail("model.action_begin", "action ids do not fit the vocabulary")
         if self.init.kind == "hf" and self.model.llm.vocab != 151936 and self.init.llm_dir:
             _fail("model.llm.vocab", "an imported Qwen2.5 has 151,936 embedding rows")
+        reused = self.init.statistics_sources(self.data.datasets)
+        missing = sorted(set(reused) - set(self.data.datasets))
+        if missing:
+            _fail("init.reuse_statistics", f"{missing} are not datasets of this run (data.datasets: "
+                                           f"{list(self.data.datasets)})")
+        if reused and self.data.statistics_path is not None:
+            _fail("init.reuse_statistics", f"conflicts with data.statistics_path={self.data.statistics_path!r}: "
+                                           f"choose one source of statistics")
+        if self.lora.enabled:
+            if self.optim.freeze:
+                _fail("optim.freeze", f"with lora.enabled only the adapters train (choose them with lora.modules); "
+                                      f"got {list(self.optim.freeze)}")
+            for layer, (fan_in, fan_out) in self.lora.layer_dims(self.model).items():
+                if self.lora.rank > min(fan_in, fan_out):
+                    _fail("lora.rank", f"{self.lora.rank} exceeds the {fan_in} x {fan_out} {layer} layer of the model")
 
     def replace(self, **changes) -> TrainConfig:
         return dataclasses.replace(self, **changes)

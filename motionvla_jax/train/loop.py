@@ -89,6 +89,32 @@ def data_config(config: TrainConfig):
     return dataclasses.replace(config.data, batch_size=config.batch_size // jax.process_count())
 
 
+def reuse_statistics(config: TrainConfig, workdir: Path) -> TrainConfig:
+    """``config`` unchanged, or, with ``init.reuse_statistics``, the config the data pipelines of this run read:
+    the base checkpoint's statistics of the named datasets (computed ones for the others) written to
+    ``WORKDIR/dataset_statistics.process<i>.json`` and named by ``data.statistics_path``. Those statistics then
+    normalize the actions, de-normalize the metrics and are stored in this run's checkpoints for the policy."""
+    sources = config.init.statistics_sources(config.data.datasets)
+    if not sources:
+        return config
+    from motionvla_jax.atomic import output_error
+    from motionvla_jax.data import stats
+
+    table = ckpt.base_statistics(config.init.checkpoint, sources)
+    for name in config.data.datasets:
+        if name not in table:
+            table[name] = stats.dataset_statistics(name, config.data.data_dir, skip_bad_episodes=not config.data.strict)
+    for name, base in sources.items():
+        logger.info("statistics of %s: reused from %s's %s", name, config.init.checkpoint, base)
+    path = workdir / f"dataset_statistics.process{jax.process_index()}.json"
+    try:
+        stats.save_dataset_statistics({name: table[name] for name in config.data.datasets}, path)
+    except OSError as err:
+        raise output_error(path, err) from None
+    return config.replace(data=dataclasses.replace(config.data, statistics_path=str(path)),
+                          init=dataclasses.replace(config.init, reuse_statistics=()))
+
+
 def tokenizer_facts(config: TrainConfig) -> dict[str, Any]:
     from motionvla_jax.tokens import QWEN
 
@@ -124,18 +150,19 @@ def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
 
 def init_params(config: TrainConfig, parts: st.Parts, shardings: tuple[dict, dict]) -> tuple[dict, dict]:
     """Trainable and other params per ``config.init``, created directly with their shardings."""
-    from motionvla_jax.models.vla import VLA
-
     init = config.init
 
     def fresh():
-        return st.split_model(VLA(config.model, rngs=nnx.Rngs(init.seed)), config)
+        return st.split_model(st.build_model(config, init.seed), config)
 
     trainable, rest = jax.jit(fresh, out_shardings=shardings)()
     if init.kind == "hf":
         trainable, rest = _load_hf(config, parts, trainable, rest, shardings)
+    elif init.kind == "checkpoint" and config.lora.enabled:  # the base from the checkpoint, fresh adapters
+        rest = _restore_params(config, st.abstract_tree(nnx.to_pure_dict(parts.rest), shardings[1]))
     elif init.kind == "checkpoint":
-        trainable, rest = _load_checkpoint_params(config, parts, shardings)
+        full = _restore_params(config, params_target(parts, shardings))
+        trainable, rest = _split_like(full, nnx.to_pure_dict(parts.trainable), nnx.to_pure_dict(parts.rest))
     return trainable, rest
 
 
@@ -156,13 +183,14 @@ def _load_hf(config, parts, trainable, rest, shardings):
     return jax.device_put(trainable, shardings[0]), jax.device_put(rest, shardings[1])
 
 
-def _load_checkpoint_params(config, parts, shardings):
-    """Params of another run (stage 1 for stage 2): every parameter must match this model's shapes."""
+def _restore_params(config, target: dict) -> dict:
+    """The ``params`` item of another run (stage 1 for stage 2, or a LoRA run's base) restored into ``target``:
+    every parameter must match this model's shapes (dtypes are cast to the target's)."""
     workdir, step = ckpt.locate(Path(config.init.checkpoint), None)
     with ckpt.manager(workdir, read_only=True) as mgr:
-        step, restored = ckpt.restore(mgr, params_target=params_target(parts, shardings), state_target=None, step=step)
+        step, restored = ckpt.restore(mgr, params_target=target, state_target=None, step=step)
     logger.info("init: params of %s step %d (optimizer starts fresh)", workdir, step)
-    return _split_like(restored[ckpt.PARAMS], nnx.to_pure_dict(parts.trainable), nnx.to_pure_dict(parts.rest))
+    return restored[ckpt.PARAMS]
 
 
 def params_target(parts: st.Parts, shardings: tuple[dict, dict]) -> dict:
@@ -209,13 +237,15 @@ class Trainer:
         self.opt_shardings = st.opt_state_shardings(self.tx, self.abstract[0], self.shardings[0], mesh)
         self.replicated = NamedSharding(mesh, PartitionSpec())
         self.accum = config.grad_accum(mesh.shape['data'] * mesh.shape['fsdp'])
+        self.lora = config.lora.enabled  # trainable = the adapters; the params item holds the merged model
         self.num_datasets = num_datasets
         self.table = None  # per-dataset de-normalization arrays; set_statistics fills it
         from motionvla_jax.data.sharding import batch_spec
 
         self.batch_sharding = NamedSharding(mesh, batch_spec(mesh))
+        dropout_seed = config.init.seed if self.lora and config.lora.dropout > 0 else None
         step = make_train_step(self.parts, self.tx, accum=self.accum, max_targets=config.max_targets,
-                               schedule=st.learning_rate(config.optim, config.steps))
+                               schedule=st.learning_rate(config.optim, config.steps), dropout_seed=dropout_seed)
         table_sharding = {"q01": self.replicated, "q99": self.replicated, "mask": self.replicated}
         self.step_fn = jax.jit(
             step,
@@ -227,6 +257,9 @@ class Trainer:
         self.eval_fn = jax.jit(make_eval_step(self.parts, max_targets=config.max_targets),
                                in_shardings=(self.shardings[0], self.shardings[1], self.batch_sharding,
                                              table_sharding), out_shardings=self.replicated)
+        # LoRA: the inference params (base with the adapters merged) have the base's structure, i.e. rest's
+        self.merge_fn = jax.jit(self.parts.merged_params, in_shardings=self.shardings,
+                                out_shardings=self.shardings[1]) if self.lora else None
 
     def set_statistics(self, statistics: list[dict]) -> None:
         """The action statistics of each dataset of the mixture, in its order (batch.dataset_index)."""
@@ -242,6 +275,10 @@ class Trainer:
         shapes = dict(images=((b, image, image, 3), jnp.uint8), tokens=((b, length), jnp.int32),
                       lengths=((b,), jnp.int32), loss_mask=((b, length), jnp.bool_), actions=((b, 7), jnp.float32),
                       motion_codes=((b, 6), jnp.int8), dataset_index=((b,), jnp.int32))
+        if self.config.model.wrist_camera:  # the optional inputs (batch.py), where the model takes them
+            shapes["wrist_images"] = shapes["images"]
+        if self.config.model.state_dim:
+            shapes["state"] = ((b, self.config.model.state_dim), jnp.float32)
         return Batch(**{k: jax.ShapeDtypeStruct(s, d, sharding=self.batch_sharding) for k, (s, d) in shapes.items()})
 
     def abstract_args(self):
@@ -258,8 +295,19 @@ class Trainer:
 
     def state_target(self) -> dict:
         abstract_opt = jax.eval_shape(self.tx.init, self.abstract[0])
-        return {"opt_state": st.abstract_tree(abstract_opt, self.opt_shardings),
-                "step": jax.ShapeDtypeStruct((), jnp.int32, sharding=self.replicated)}
+        target = {"opt_state": st.abstract_tree(abstract_opt, self.opt_shardings),
+                  "step": jax.ShapeDtypeStruct((), jnp.int32, sharding=self.replicated)}
+        if self.lora:
+            target["adapters"] = st.abstract_tree(self.abstract[0], self.shardings[0])
+        return target
+
+    def checkpoint_items(self, trainable: dict, rest: dict, opt_state: Any, step: int) -> tuple[dict, dict]:
+        """``(params, state)`` items of a save: all params and the optimizer state, or for LoRA the merged params
+        and the adapters with their optimizer state."""
+        state = {"opt_state": opt_state, "step": jnp.asarray(step, jnp.int32)}
+        if not self.lora:
+            return _merge_dicts(trainable, rest), state
+        return self.merge_fn(trainable, rest), {**state, "adapters": trainable}
 
     def params_target(self) -> dict:
         return params_target(self.parts, self.shardings)
@@ -289,10 +337,11 @@ def train(config: TrainConfig, workdir: str) -> TrainResult:
         except OSError as err:
             raise output_error(workdir_path, err) from None
 
-    pipeline = build_pipeline(data_config(config))
+    data_run = reuse_statistics(config, workdir_path)  # the config whose data pipelines this run reads
+    pipeline = build_pipeline(data_config(data_run))
     statistics = pipeline.statistics
     trainer_stats = [statistics[name]["action"] for name in pipeline.datasets]
-    evaluator = HeldOutEvaluator(config, pipeline.datasets) if config.eval.every else None
+    evaluator = HeldOutEvaluator(data_run, pipeline.datasets) if config.eval.every else None
 
     trainer = Trainer(config, mesh, len(trainer_stats))
     trainer.set_statistics(trainer_stats)
@@ -301,10 +350,14 @@ def train(config: TrainConfig, workdir: str) -> TrainResult:
     assets = ckpt.assets_dict(config, statistics, tokenizer_facts(config))
     start = 0
     if mgr.latest_step() is not None:
-        start, restored = ckpt.restore(mgr, params_target=trainer.params_target(),
+        start, restored = ckpt.restore(mgr, params_target=None if trainer.lora else trainer.params_target(),
                                        state_target=trainer.state_target(), iterator=iterator)
         _same_step_everywhere(start, workdir_path)
-        trainable, rest = trainer.split_params(restored[ckpt.PARAMS])
+        if trainer.lora:  # the frozen base from init again, the trained adapters from the state item
+            _, rest = init_params(config, trainer.parts, trainer.shardings)
+            trainable = restored[ckpt.STATE]["adapters"]
+        else:
+            trainable, rest = trainer.split_params(restored[ckpt.PARAMS])
         opt_state = restored[ckpt.STATE]["opt_state"]
         logger.info("resumed %s at step %d", workdir_path, start)
     else:
@@ -345,9 +398,8 @@ def train(config: TrainConfig, workdir: str) -> TrainResult:
                         writer.log(step, dict(evaluator.run(trainer, trainable, rest)), eval_row=True)
                     preempt = preemption.agreed(at_sync_point=step % config.log.every == 0 or last)
                     if step % config.checkpoint.every == 0 or last or preempt:
-                        ckpt.save(mgr, step, params=_merge_dicts(trainable, rest),
-                                  state={"opt_state": opt_state, "step": jnp.asarray(step, jnp.int32)},
-                                  assets=assets, iterator=iterator, force=True)
+                        params, state = trainer.checkpoint_items(trainable, rest, opt_state, step)
+                        ckpt.save(mgr, step, params=params, state=state, assets=assets, iterator=iterator, force=True)
                     if preempt and not last:
                         preempted = True
                         logger.warning("SIGTERM: saved step %d in %s; the same command resumes", step, workdir_path)

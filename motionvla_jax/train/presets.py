@@ -5,7 +5,9 @@ stages ``pretrain`` (motion-only, stage 1), ``finetune`` (motion + action, stage
 "w/o motion" arm); mixtures ``oxe7`` (stage 1 only) and the four LIBERO suites and ``bridge`` (stage 2 only), as the
 paper uses them. ``{size}-pretrain-oxe7-rawmotion`` pretrains on the fixed-threshold baseline's labels tuned per dataset (the paper's
 "raw motion" ablation row). The "from scratch" arm is a finetune preset with ``init.kind=random`` (the default);
-stage 2 after stage 1 sets ``--init.kind checkpoint --init.checkpoint STAGE1_WORKDIR``.
+stage 2 after stage 1 sets ``--init.kind checkpoint --init.checkpoint STAGE1_WORKDIR``. Every finetune preset has a
+``-lora`` twin (``{size}-finetune-{mixture}-lora``): LoRA adapters on the LLM's attention and MLP projections over a
+frozen base stored in bf16, with OpenVLA's LoRA recipe (rank 32, alpha 16, no dropout, lr 5e-4).
 
 Paper (Implementation Details): global batch 2048 for pretraining and 512 for finetuning, lr 2e-5, 224 px images.
 AdamW and clipping at 1.0 follow OpenVLA; the step counts are this project's choice (the paper gives none).
@@ -13,11 +15,12 @@ AdamW and clipping at 1.0 follow OpenVLA; the step counts are this project's cho
 
 from __future__ import annotations
 
+import dataclasses
 import fnmatch
 
 from motionvla_jax.data.pipeline_config import MotionLabeler, PipelineConfig
 from motionvla_jax.models.vla import VLAConfig
-from motionvla_jax.train.config import (CheckpointConfig, EvalConfig, LogConfig, MeshConfig, OptimConfig,
+from motionvla_jax.train.config import (CheckpointConfig, EvalConfig, LogConfig, LoraConfig, MeshConfig, OptimConfig,
                                         TrainConfigError,
                                         TrainConfig)
 
@@ -95,6 +98,22 @@ def _build(size: str, stage: str, mixture: str, *, raw_motion: bool = False) -> 
     )
 
 
+# OpenVLA's LoRA finetuning (rank 32, alpha min(rank, 16), dropout 0, lr 5e-4, all linear layers of the LLM here);
+# the tiny model keeps its own lr and takes rank 4 (its k/v projections are 32 wide).
+LORA = LoraConfig(enabled=True, rank=32, alpha=16.0, dropout=0.0)
+LORA_LR = 5e-4
+
+
+def _lora(config: TrainConfig, size: str) -> TrainConfig:
+    """The ``-lora`` twin of a finetune preset: only adapters train; the frozen base is stored in bf16 (the tiny
+    model stays float32, the CPU tests' precision)."""
+    if size == "tiny":
+        return config.replace(name=f"{config.name}-lora", lora=dataclasses.replace(LORA, rank=4, alpha=8.0))
+    model = config.model.with_precision(dtype="bfloat16", param_dtype="bfloat16", remat="full")
+    return config.replace(name=f"{config.name}-lora", model=model, lora=LORA,
+                          optim=dataclasses.replace(config.optim, lr=LORA_LR))
+
+
 def _registry() -> dict[str, TrainConfig]:
     configs: dict[str, TrainConfig] = {}
     for size in SIZES:
@@ -102,6 +121,9 @@ def _registry() -> dict[str, TrainConfig]:
             for mixture in mixtures:
                 config = _build(size, stage, mixture)
                 configs[config.name] = config
+                if stage == "finetune":
+                    twin = _lora(config, size)
+                    configs[twin.name] = twin
         raw = _build(size, "pretrain", "oxe7", raw_motion=True)
         configs[raw.name] = raw
     return configs

@@ -2,7 +2,8 @@
 
 Training works on pure dicts (``nnx.to_pure_dict``) so that optax, orbax, ``jax.jit`` shardings and checkpoints
 all see the same simple trees; ``Parts.merge`` puts a model back together inside a jitted function. Which
-parameters train is decided here once (``VLAConfig.freeze`` and ``OptimConfig.freeze`` path patterns).
+parameters train is decided here once (``VLAConfig.freeze`` and ``OptimConfig.freeze`` path patterns; with
+``TrainConfig.lora`` the LoRA adapters only, over a frozen base that is everything else).
 """
 
 from __future__ import annotations
@@ -27,8 +28,25 @@ def path_name(path: tuple) -> str:
     return ".".join(str(p) for p in path)
 
 
-def trainable_predicate(model_config: VLAConfig, optim: OptimConfig):
-    """nnx filter (path, value) -> bool of the parameters that get gradients."""
+def build_model(config: TrainConfig, seed: int) -> VLA:
+    """``VLA(config.model)`` with its LoRA adapters when ``config.lora.enabled`` (adapters seeded apart from the base)."""
+    model = VLA(config.model, rngs=nnx.Rngs(seed))
+    if config.lora.enabled:
+        from motionvla_jax.models import lora
+        from motionvla_jax.models.config_base import DTYPES
+
+        cfg = config.lora
+        lora.attach(model, rank=cfg.rank, alpha=cfg.alpha, dropout=cfg.dropout, modules=cfg.modules,
+                    param_dtype=DTYPES[cfg.param_dtype], rngs=nnx.Rngs(jax.random.fold_in(jax.random.key(seed), 1)))
+    return model
+
+
+def trainable_predicate(model_config: VLAConfig, optim: OptimConfig, *, lora: bool = False):
+    """nnx filter (path, value) -> bool of the parameters that get gradients: with ``lora`` the adapters only."""
+    if lora:
+        from motionvla_jax.models.lora import is_adapter
+
+        return is_adapter
     patterns = [re.compile(p) for p in optim.freeze]
     frozen_by_model = nnx.filterlib.to_predicate(frozen_filter(model_config))
 
@@ -58,16 +76,29 @@ class Parts:
         return nnx.merge(self.graphdef, t, r)
 
 
+    def merged_params(self, trainable: dict, rest: dict) -> dict:
+        """The params of the model that inference builds: with LoRA adapters, the base params with every adapter
+        folded into its kernel (``models.lora.merge_into``), shaped like ``rest``; otherwise trainable and rest."""
+        from motionvla_jax.models import lora
+
+        model = lora.merge_into(self.merge(trainable, rest))
+        return nnx.to_pure_dict(nnx.state(model))
+
+
 def abstract_parts(config: TrainConfig) -> Parts:
-    """The split of ``VLA(config.model)`` without allocating it."""
-    abstract = nnx.eval_shape(lambda: VLA(config.model, rngs=nnx.Rngs(0)))
-    graphdef, trainable, rest = nnx.split(abstract, trainable_predicate(config.model, config.optim), ...)
+    """The split of the run's model (``build_model``) without allocating it."""
+    abstract = nnx.eval_shape(lambda: build_model(config, 0))
+    graphdef, trainable, rest = nnx.split(abstract, _predicate(config), ...)
     return Parts(graphdef, trainable, rest)
+
+
+def _predicate(config: TrainConfig):
+    return trainable_predicate(config.model, config.optim, lora=config.lora.enabled)
 
 
 def split_model(model: VLA, config: TrainConfig) -> tuple[dict, dict]:
     """Concrete ``(trainable, rest)`` pure dicts of a built model."""
-    _, trainable, rest = nnx.split(model, trainable_predicate(config.model, config.optim), ...)
+    _, trainable, rest = nnx.split(model, _predicate(config), ...)
     return nnx.to_pure_dict(trainable), nnx.to_pure_dict(rest)
 
 

@@ -18,7 +18,7 @@ import numpy as np
 import optax
 
 from motionvla_jax.batch import Batch
-from motionvla_jax.models.vla import first_targets, text_valid, token_metrics
+from motionvla_jax.models.vla import first_targets, optional_inputs, text_valid, token_metrics
 from motionvla_jax.parallel.rules import constrain
 from motionvla_jax.tokens import QWEN, ActionTokenizer
 from motionvla_jax.train.state import Parts
@@ -51,10 +51,10 @@ def batch_sums(model, batch: Batch, *, max_targets: int | None, table: Mapping[s
     targets = tokens[:, 1:]
     dropped = jnp.zeros((), jnp.int32)
     if max_targets is None:
-        logits = model.target_logits(batch.images, tokens, lengths)
+        logits = model.target_logits(batch.images, tokens, lengths, **optional_inputs(batch))
     else:
         index, mask, dropped = first_targets(mask, max_targets)
-        logits = model.target_logits(batch.images, tokens, lengths, index)
+        logits = model.target_logits(batch.images, tokens, lengths, index, **optional_inputs(batch))
         targets = jnp.take_along_axis(targets, index, axis=1)
     loss, _ = token_metrics(logits, targets, mask, action_begin=cfg.action_begin,
                             num_action_tokens=cfg.num_action_tokens)
@@ -115,31 +115,40 @@ def split_micro(batch: Batch, accum: int) -> Batch:
 
 
 def make_train_step(parts: Parts, tx: optax.GradientTransformation, *, accum: int, max_targets: int | None,
-                    schedule: optax.Schedule) -> Callable:
+                    schedule: optax.Schedule, dropout_seed: int | None = None) -> Callable:
     """The pure train step (not yet jitted): ``(trainable, rest, opt_state, step, batch, table) -> (trainable,
-    opt_state, metrics)``."""
+    opt_state, metrics)``. With ``dropout_seed`` the model's LoRA adapters drop inputs with keys derived from the
+    seed, the step and the micro-batch (``models.lora.enable_dropout``), so a resumed run draws the same masks."""
 
-    def micro_loss(trainable, rest, micro: Batch, table, total):
-        sums = batch_sums(parts.merge(trainable, rest), micro, max_targets=max_targets, table=table)
+    def micro_loss(trainable, rest, micro: Batch, table, total, key):
+        model = parts.merge(trainable, rest)
+        if key is not None:
+            from motionvla_jax.models.lora import enable_dropout
+
+            enable_dropout(model, key)
+        sums = batch_sums(model, micro, max_targets=max_targets, table=table)
         return sums["nll_sum"] / jnp.maximum(total, 1), sums
 
     grad_fn = jax.grad(micro_loss, has_aux=True)
 
     def step(trainable, rest, opt_state, step_index, batch: Batch, table):
         total = num_targets(batch)
+        key = None if dropout_seed is None else jax.random.fold_in(jax.random.key(dropout_seed), step_index)
         if accum == 1:
-            grads, sums = grad_fn(trainable, rest, batch, table, total)
+            grads, sums = grad_fn(trainable, rest, batch, table, total, key)
         else:
             micros = split_micro(batch, accum)
 
-            def body(carry, micro):
+            def body(carry, inputs):
                 g_acc, s_acc = carry
-                g, s = grad_fn(trainable, rest, micro, table, total)
+                micro, index = inputs
+                g, s = grad_fn(trainable, rest, micro, table, total,
+                               None if key is None else jax.random.fold_in(key, index))
                 return (jax.tree.map(jnp.add, g_acc, g), jax.tree.map(jnp.add, s_acc, s)), None
 
             zeros_g = jax.tree.map(lambda x: jnp.zeros(x.shape, jnp.float32), trainable)
             zeros_s = {k: jnp.zeros((), jnp.float32) for k in _SUMMED}
-            (grads, sums), _ = jax.lax.scan(body, (zeros_g, zeros_s), micros)
+            (grads, sums), _ = jax.lax.scan(body, (zeros_g, zeros_s), (micros, jnp.arange(accum, dtype=jnp.int32)))
         grads = jax.tree.map(lambda g, p: g.astype(p.dtype), grads, trainable)
         updates, opt_state = tx.update(grads, opt_state, trainable)
         trainable = optax.apply_updates(trainable, updates)
