@@ -29,6 +29,7 @@ float32 operations with them, so the two agree bit for bit wherever the window s
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -152,7 +153,7 @@ class _Scratch:
         self._flat: dict[str, np.ndarray] = {}
 
     def get(self, name: str, shape: tuple[int, ...], dtype, fill=None) -> np.ndarray:
-        size = int(np.prod(shape))
+        size = math.prod(shape)
         buf = self._flat.get(name)
         if buf is None or buf.size < size or buf.dtype != dtype:
             buf = self._flat[name] = np.empty(size, dtype=dtype)
@@ -217,10 +218,15 @@ def _label_chunk(x: np.ndarray, lengths: np.ndarray, plan: AdaptivePlan, config:
     disp[:, 0] = 0.0
     group = np.empty((4, total), dtype=F32)
     fired = []
+    mid2 = None  # the drift window's steadiness test reuses the mid windows' squared group sizes
     for k, (w, gate2) in enumerate(zip(windows, gates)):
         d = disp[:, 1 + (first + k) * total:1 + (first + k + 1) * total]
         np.multiply(backward_shift(sums.window(w), w, 0.0), plan.span(w) / np.minimum(reach, F32(w)), out=d)
-        m = group_sq(d, group, scratch.get("sq", d.shape, F32)) > gate2[:, None]
+        size2 = group_sq(d, group, scratch.get("sq", d.shape, F32))
+        if k == 1 and plan.w_drift:
+            mid2 = size2.copy() if forward else group_sq(sums.window(w) * (plan.span(w) / F32(w)),
+                                                            np.empty_like(group), scratch.get("sq", d.shape, F32))
+        m = size2 > gate2[:, None]
         m &= valid
         fired.append(m)
     speed2 = group_sq(u, group, scratch.get("sq", u.shape, F32))
@@ -238,7 +244,7 @@ def _label_chunk(x: np.ndarray, lengths: np.ndarray, plan: AdaptivePlan, config:
     step = np.arange(total, dtype=column_type)
     pick = np.zeros((4, total), dtype=column_type)
     if plan.w_drift:
-        drift = _drift_fired(u, sums, remaining, body, plan, scratch, disp[:, 1:1 + total], valid)
+        drift = _drift_fired(sums, mid2, remaining, body, plan, scratch, disp[:, 1:1 + total])
         np.maximum(pick, shift_steps(drift * (step + column_type(1)), plan.w_drift // 2, 0), out=pick)
     for k, w in enumerate(windows):
         column = fired[k] * (step + column_type(1 + (first + k) * total))  # 0 where it did not fire
@@ -318,34 +324,37 @@ def _label_chunk(x: np.ndarray, lengths: np.ndarray, plan: AdaptivePlan, config:
         repeat_last_code(out, lengths)
 
 
-def _l1_groups(x: np.ndarray, out: np.ndarray) -> np.ndarray:
+def _l1_groups(x: np.ndarray, out: np.ndarray, scratch: _Scratch) -> np.ndarray:
     """Pose planes x [6, N] -> out [4, N] L1 group sizes: (|x| + |y|) + |z|, |roll|, |pitch|, |yaw|."""
-    a = np.abs(x)
+    a = np.abs(x, out=scratch.get("sq", x.shape, F32))
     np.add(a[0], a[1], out=out[0])
     out[0] += a[2]
     out[1:] = a[3:]
     return out
 
 
-def _drift_fired(u: np.ndarray, sums: SlidingWindows, remaining: np.ndarray, body, plan: AdaptivePlan,
-                 scratch: _Scratch, d: np.ndarray, valid: np.ndarray) -> np.ndarray:
+def _drift_fired(sums: SlidingWindows, mid2: np.ndarray, remaining: np.ndarray, body, plan: AdaptivePlan,
+                 scratch: _Scratch, d: np.ndarray) -> np.ndarray:
     """[4, N] bool: the drift window starting at t (forward, whatever the direction: it marks its centre) fires
-    for each group; writes its displacements into d [6, N]. The window must lie wholly inside the episode."""
-    total = u.shape[1]
+    for each group; writes its displacements into d [6, N]. The window must lie wholly inside the episode.
+    mid2 [4, N]: squared group sizes of the forward mid windows' displacements."""
+    total = d.shape[1]
     w, wm = plan.w_drift, plan.w_mid
     s_d = sums.window(w)
     np.multiply(s_d, plan.span(w) / F32(w), out=d)
-    fired = group_sq(d, np.empty((4, total), F32), scratch.get("sq", d.shape, F32)) > plan.gate2_drift[:, None]
-    full = np.zeros(total, dtype=bool)
+    size2 = group_sq(d, scratch.get("drift2", (4, total), F32), scratch.get("sq", d.shape, F32))
+    fired = size2 > plan.gate2_drift[:, None]  # far enough
+    full = scratch.get("full", (total,), bool, fill=False)
     np.greater_equal(remaining, w, out=body(full))
     fired &= full  # (remaining >= w: a real step)
-    s_m = sums.window(wm)
-    n_sub = w - wm + 1
-    sub2 = group_sq(s_m, np.empty((4, total), F32), scratch.get("sq", s_m.shape, F32))
-    net2 = group_sq(s_d, np.empty((4, total), F32), scratch.get("sq", s_d.shape, F32))
-    fired &= SlidingWindows(sub2, np.minimum).window(n_sub) >= net2 * plan.steady2  # steady
-    path = SlidingWindows(_l1_groups(s_m, np.empty((4, total), F32)), np.add).window(n_sub)
-    fired &= _l1_groups(s_d, np.empty((4, total), F32)) * plan.straight_net >= path * plan.straight_path  # straight
+    n_sub = w - wm + 1  # the mid windows inside
+    size2 *= plan.steady2
+    fired &= scratch.windows("mid2", mid2, np.minimum).window(n_sub) >= size2  # steady
+    path = scratch.windows("l1", _l1_groups(sums.window(wm), scratch.get("l1", (4, total), F32), scratch),
+                           np.add).window(n_sub)
+    net = _l1_groups(s_d, scratch.get("net1", (4, total), F32), scratch)
+    net *= plan.straight_net
+    fired &= net >= path * plan.straight_path  # straight
     return fired
 
 

@@ -77,12 +77,12 @@ def adaptive_reference(actions: np.ndarray, fps: float, q01, q99, config: Adapti
         if not w or t < 0 or t + w > steps:
             return [False] * 4
         net = raw_sum(t, w)
-        far = _group_sq([v * (plan.span(w) / f32(w)) for v in net])
-        net2, net1 = _group_sq(net), l1(net)
-        subs = [raw_sum(s, wm) for s in range(t, t + w - wm + 1)]
-        sub2 = [_group_sq(m) for m in subs]
-        path = [f32(sum(float(l1(m)[g]) for m in subs)) for g in range(4)]
-        return [bool(far[g] > plan.gate2_drift[g]) and all(q[g] >= net2[g] * plan.steady2 for q in sub2)
+        far = _group_sq([v * (plan.span(w) / f32(w)) for v in net])  # squared sizes of the displacement
+        subs = [raw_sum(s, wm) for s in range(t, t + w - wm + 1)]  # the mid windows inside
+        sub2 = [_group_sq([v * (plan.span(wm) / f32(wm)) for v in m]) for m in subs]
+        path = [f32(sum(float(l1(m)[g]) for m in subs)) for g in range(4)]  # L1 path of the raw mid-window sums
+        net1 = l1(net)
+        return [bool(far[g] > plan.gate2_drift[g]) and all(q[g] >= far[g] * plan.steady2 for q in sub2)
                 and bool(net1[g] * plan.straight_net >= path[g] * plan.straight_path) for g in range(4)]
 
     def nearest(flags: list[list[bool]], s: int, g: int, w: int) -> int | None:
