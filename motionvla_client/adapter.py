@@ -4,7 +4,9 @@ Why: the benchmark loops (``libero.py``, ``simpler.py``) should not care where t
 through the published ``openpi-client`` package (``WebsocketClientPolicy``: openpi's msgpack-numpy wire format, the
 metadata frame on connect), exactly as any openpi user would; an in-process policy is any object with
 ``infer(image, instruction, *, motion=None)`` returning ``.action`` (float [7]) and ``.motion`` (str) and a
-``metadata`` dict (``motionvla_jax.policy.Policy`` is one). Both give back a validated ``Reply``.
+``metadata`` dict (``motionvla_jax.policy.Policy`` is one). Both give back a validated ``Reply``. A checkpoint
+with a wrist camera or a proprio token says so in its metadata (``uses_wrist_camera``, ``state_dim``); the
+loops then pass ``wrist_image=`` / ``state=`` too.
 """
 
 from __future__ import annotations
@@ -34,9 +36,21 @@ class Reply:
 class PolicyLike(Protocol):
     metadata: Mapping[str, Any]
 
-    def infer(self, image: np.ndarray, instruction: str, *, motion: str | None = None) -> Reply: ...
+    def infer(self, image: np.ndarray, instruction: str, *, motion: str | None = None,
+              wrist_image: np.ndarray | None = None, state: np.ndarray | None = None) -> Reply: ...
 
     def close(self) -> None: ...
+
+
+def uses_wrist_camera(metadata: Mapping[str, Any]) -> bool:
+    """Whether the policy sees a wrist camera (``"wrist"`` in its metadata's ``cameras``)."""
+    return "wrist" in (metadata.get("cameras") or ())
+
+
+def state_dim(metadata: Mapping[str, Any]) -> int:
+    """Length of the proprio state the policy takes (0: none), from its metadata's ``state`` entry."""
+    state = metadata.get("state")
+    return int(state.get("dim", 0)) if isinstance(state, Mapping) else 0
 
 
 def _check_action(action: Any, source: str) -> np.ndarray:
@@ -101,9 +115,14 @@ class ServerPolicy:
             raise ServerError(f"{self.address}: the metadata frame is not a map (got {type(metadata).__name__})")
         self.metadata = metadata
 
-    def infer(self, image: np.ndarray, instruction: str, *, motion: str | None = None) -> Reply:
+    def infer(self, image: np.ndarray, instruction: str, *, motion: str | None = None,
+              wrist_image: np.ndarray | None = None, state: np.ndarray | None = None) -> Reply:
         obs: dict[str, Any] = {"observation/image": np.ascontiguousarray(image, dtype=np.uint8),
                                "prompt": instruction}
+        if wrist_image is not None:
+            obs["observation/wrist_image"] = np.ascontiguousarray(wrist_image, dtype=np.uint8)
+        if state is not None:
+            obs["observation/state"] = np.ascontiguousarray(state, dtype=np.float32).reshape(-1)
         if motion:
             obs["motion"] = motion
         try:
@@ -128,8 +147,10 @@ class LocalPolicy:
         self._policy = policy
         self.metadata = dict(metadata if metadata is not None else policy.metadata)
 
-    def infer(self, image: np.ndarray, instruction: str, *, motion: str | None = None) -> Reply:
-        result = self._policy.infer(image, instruction, motion=motion)
+    def infer(self, image: np.ndarray, instruction: str, *, motion: str | None = None,
+              wrist_image: np.ndarray | None = None, state: np.ndarray | None = None) -> Reply:
+        extra = {k: v for k, v in (("wrist_image", wrist_image), ("state", state)) if v is not None}
+        result = self._policy.infer(image, instruction, motion=motion, **extra)
         return Reply(action=_check_action(result.action, "policy"), motion=str(getattr(result, "motion", "") or ""),
                      timing=dict(getattr(result, "timing", {}) or {}))
 

@@ -30,9 +30,10 @@ from typing import Any
 import numpy as np
 
 from motionvla_client import results as R
-from motionvla_client.adapter import PolicyLike
+from motionvla_client.adapter import PolicyLike, state_dim, uses_wrist_camera
 from motionvla_client.errors import EvalError
 from motionvla_client.images import check_image, jpeg_roundtrip, rotate180
+from motionvla_client.rotations import quat_xyzw_to_axis_angle
 
 
 @dataclasses.dataclass(frozen=True)
@@ -126,6 +127,40 @@ def policy_image(agentview: np.ndarray, *, jpeg: bool = True) -> np.ndarray:
     return jpeg_roundtrip(upright) if jpeg else upright
 
 
+WRIST_CAMERA = "robot0_eye_in_hand"  # LIBERO's wrist camera (its frames: obs["robot0_eye_in_hand_image"])
+LIBERO_STATE_DIM = 8
+
+
+def libero_state(obs: Mapping[str, Any]) -> np.ndarray:
+    """float32 [8] proprio state as LIBERO's RLDS ``observation/state`` holds it: EEF position 3, EEF orientation as
+    robosuite's axis-angle 3, the two finger joint positions."""
+    try:
+        parts = (np.asarray(obs["robot0_eef_pos"], np.float64).reshape(3),
+                 quat_xyzw_to_axis_angle(obs["robot0_eef_quat"]),
+                 np.asarray(obs["robot0_gripper_qpos"], np.float64).reshape(2))
+    except KeyError as err:
+        raise EvalError(f"LIBERO observation lacks {err.args[0]!r}, needed for the policy's proprio state") from None
+    return np.concatenate(parts).astype(np.float32)
+
+
+def policy_inputs(obs: Mapping[str, Any], metadata: Mapping[str, Any], *, jpeg: bool = True) -> dict[str, Any]:
+    """What the policy gets from one observation: the upright agent view, and where the policy's metadata asks for
+    them the wrist frame (flipped and JPEG round-tripped the same way, as the RLDS release stores both) and the 8-D
+    state. The keyword names are ``PolicyLike.infer``'s."""
+    out: dict[str, Any] = {"image": policy_image(obs["agentview_image"], jpeg=jpeg)}
+    if uses_wrist_camera(metadata):
+        if f"{WRIST_CAMERA}_image" not in obs:
+            raise EvalError(f"the policy sees a wrist camera but the LIBERO env renders no {WRIST_CAMERA!r} camera")
+        out["wrist_image"] = policy_image(obs[f"{WRIST_CAMERA}_image"], jpeg=jpeg)
+    dim = state_dim(metadata)
+    if dim:
+        if dim != LIBERO_STATE_DIM:
+            raise EvalError(f"the policy takes a {dim}-D state; LIBERO's is {LIBERO_STATE_DIM}-D (EEF pos, "
+                            "axis-angle, fingers)")
+        out["state"] = libero_state(obs)
+    return out
+
+
 def unnorm_candidates(suite: str) -> tuple[str, str]:
     """OpenVLA's ``unnorm_key``: the suite name, or the regenerated ``{suite}_no_noops`` dataset."""
     return suite, f"{suite}_no_noops"
@@ -145,7 +180,8 @@ def check_unnorm_key(suite: str, metadata: Mapping[str, Any], source: str) -> st
 def describe_image_path(metadata: Mapping[str, Any]) -> dict:
     """What the policy does to the frame we send, from its metadata (recorded with the results)."""
     return {"policy_image_size": metadata.get("image_size"), "center_crop": metadata.get("center_crop"),
-            "crop_scale": metadata.get("crop_scale"), "client_steps": ["rotate180", "jpeg_roundtrip(95)"]}
+            "crop_scale": metadata.get("crop_scale"), "client_steps": ["rotate180", "jpeg_roundtrip(95)"],
+            "wrist_camera": uses_wrist_camera(metadata), "state_dim": state_dim(metadata)}
 
 
 @dataclasses.dataclass
@@ -178,8 +214,9 @@ def run_episode(env: Any, policy: PolicyLike, instruction: str, init_state: np.n
     success = False
     steps = 0
     while steps < max_steps:
-        image = policy_image(obs["agentview_image"], jpeg=jpeg)
-        reply = policy.infer(image, instruction)
+        inputs = policy_inputs(obs, policy.metadata, jpeg=jpeg)
+        image = inputs.pop("image")
+        reply = policy.infer(image, instruction, **inputs)
         command = libero_action(reply.action)
         if on_step is not None:
             on_step(steps, obs["agentview_image"], image, reply, command)
@@ -218,8 +255,8 @@ def simulator_versions() -> dict:
         "MUJOCO_GL": os.environ.get("MUJOCO_GL")}
 
 
-def make_env(suite_name: str, task_id: int, resolution: int, env_seed: int):
-    """(env, task, initial states) for one task: agent-view camera only (the only one the policy sees)."""
+def make_env(suite_name: str, task_id: int, resolution: int, env_seed: int, *, wrist: bool = False):
+    """(env, task, initial states) for one task: the agent-view camera, and the wrist camera with ``wrist``."""
     benchmark, get_libero_path, OffScreenRenderEnv = import_libero()
     suite = benchmark.get_benchmark_dict()[suite_name]()
     if not 0 <= task_id < suite.get_num_tasks():
@@ -228,7 +265,7 @@ def make_env(suite_name: str, task_id: int, resolution: int, env_seed: int):
     init_states = suite.get_task_init_states(task_id)
     bddl = Path(get_libero_path("bddl_files")) / task.problem_folder / task.bddl_file
     env = OffScreenRenderEnv(bddl_file_name=str(bddl), camera_heights=resolution, camera_widths=resolution,
-                             camera_names=["agentview"])
+                             camera_names=["agentview"] + ([WRIST_CAMERA] if wrist else []))
     env.seed(env_seed)
     return env, task, init_states
 
@@ -289,10 +326,15 @@ def evaluate(policy_for_suite: Callable[[str], PolicyLike], config: LiberoConfig
                 continue
             policy = None
             for task_id, name, instruction in pending:
-                env, task, init_states = make_env(suite, task_id, config.resolution, config.env_seed)
+                wrist = policy is not None and uses_wrist_camera(policy.metadata)
+                env, task, init_states = make_env(suite, task_id, config.resolution, config.env_seed, wrist=wrist)
                 try:
                     if policy is None:
                         policy = policy_for_suite(suite)
+                        if uses_wrist_camera(policy.metadata):  # known only now: render the wrist camera too
+                            env.close()
+                            env, task, init_states = make_env(suite, task_id, config.resolution, config.env_seed,
+                                                              wrist=True)
                         if config.unnorm_check:
                             check_unnorm_key(suite, policy.metadata, getattr(policy, "address", "policy"))
                         metadata_seen[suite] = dict(policy.metadata) | {

@@ -36,6 +36,17 @@ def quaternion_to_axis_angle(q: np.ndarray) -> tuple[np.ndarray, float]:
     return np.array([x, y, z]) / math.sqrt(norm2), 2.0 * math.acos(max(-1.0, min(1.0, w)))
 
 
+def quat_xyzw_to_axis_angle(quat: np.ndarray) -> np.ndarray:
+    """robosuite's ``quat2axisangle``: (x, y, z, w) -> axis * angle [3] with angle = 2 acos(w) in [0, 2π) and
+    zeros for the identity; the map LIBERO's RLDS ``observation/state`` was recorded with (EEF orientation)."""
+    x, y, z, w = (float(v) for v in np.asarray(quat, dtype=np.float64).reshape(4))
+    w = max(-1.0, min(1.0, w))
+    den = math.sqrt(1.0 - w * w)
+    if math.isclose(den, 0.0):
+        return np.zeros(3)
+    return np.array([x, y, z]) * 2.0 * math.acos(w) / den
+
+
 def euler_to_axis_angle(rpy: np.ndarray) -> np.ndarray:
     """roll/pitch/yaw delta [3] -> axis * angle [3] (float64)."""
     roll, pitch, yaw = (float(v) for v in np.asarray(rpy, dtype=np.float64).reshape(3))

@@ -189,7 +189,7 @@ def _gripper(problems: list[str], where: str, block: Any) -> GripperRule | None:
 
 
 _TOP_KEYS = {"name", "format", "versions", "fps", "image_key", "instruction_key", "action", "state",
-             "motion_signal", "notes"}
+             "motion_signal", "notes", "wrist_image_key", "proprio_key"}
 
 
 def parse(declaration: Mapping[str, Any], file: str | os.PathLike, *, expected_name: str | None = None):
@@ -226,6 +226,12 @@ def parse(declaration: Mapping[str, Any], file: str | os.PathLike, *, expected_n
     image_key = declaration.get("image_key")
     if not isinstance(image_key, str) or not image_key:
         problems.append(f"{f}: image_key: the primary camera's feature path is required")
+    optional_keys = {}
+    for field in ("wrist_image_key", "proprio_key"):
+        value = declaration.get(field)
+        if value is not None and (not isinstance(value, str) or not value):
+            problems.append(f"{f}: {field}: a feature path string, got {value!r}")
+        optional_keys[field] = value if isinstance(value, str) and value else None
     instruction_key = declaration.get("instruction_key", "language_instruction" if source_format == "rlds" else "task")
     if not isinstance(instruction_key, str) or not instruction_key:
         problems.append(f"{f}: instruction_key: a feature path string, got {instruction_key!r}")
@@ -257,7 +263,7 @@ def parse(declaration: Mapping[str, Any], file: str | os.PathLike, *, expected_n
                        standardize_fn=DeclaredStandardize(action, encoding, gripper, state),
                        action_encoding=f"EEF_{encoding.upper()}", notes=str(declaration.get("notes", "declared")),
                        motion_signal=signal, source_format=source_format, declaration=f, fingerprint=text,
-                       check_features=check)
+                       check_features=check, **optional_keys)
 
 
 def load(path: str | os.PathLike, *, expected_name: str | None = None):
@@ -320,6 +326,10 @@ def _check(spec, file: str, lookup: Callable[[str], tuple[str, tuple[int, ...]] 
                             f"the dataset stores shape {list(shape)}")
 
     need(spec.image_key, ("image",), "image (image_key)")
+    if spec.wrist_image_key is not None:
+        need(spec.wrist_image_key, ("image",), "wrist camera (wrist_image_key)")
+    if spec.proprio_key is not None:
+        need(spec.proprio_key, ("number",), "proprio state (proprio_key)", 1)
     need(spec.instruction_key, ("text",), "instruction (instruction_key)")
     need(fn.action.key, ("number",), "action", fn.action.width)
     if fn.state is not None:
@@ -328,31 +338,32 @@ def _check(spec, file: str, lookup: Callable[[str], tuple[str, tuple[int, ...]] 
         raise DeclarationError([f"{line} (declaration {spec.declaration})" for line in problems])
 
 
-def check_rlds_features(spec, features, file: str | os.PathLike) -> None:
-    """Checks a declaration against a tfds dataset's ``FeaturesDict`` (its ``features.json``)."""
+def rlds_feature(features, key: str) -> tuple[str, tuple[int, ...]] | None:
+    """``(kind, shape)`` of step feature ``key`` ("observation/wrist_image") of a tfds ``FeaturesDict``, kind in
+    image / text / number / other; None when the dataset has no such feature."""
     import tensorflow_datasets as tfds
 
-    steps = features["steps"]
-    steps = getattr(steps, "feature", steps)
+    node = features["steps"]
+    node = getattr(node, "feature", node)
+    for part in key.split("/"):
+        if not isinstance(node, tfds.features.FeaturesDict) or part not in node.keys():
+            return None
+        node = node[part]
+    if isinstance(node, tfds.features.Image):
+        return "image", tuple(node.shape)
+    if isinstance(node, tfds.features.Text):
+        return "text", ()
+    if isinstance(node, tfds.features.Tensor):
+        dtype = np.dtype(node.np_dtype)
+        if np.issubdtype(dtype, np.number):
+            return "number", tuple(node.shape)
+        return str(dtype), tuple(node.shape)
+    return type(node).__name__, ()
 
-    def lookup(key: str):
-        node = steps
-        for part in key.split("/"):
-            if not isinstance(node, tfds.features.FeaturesDict) or part not in node.keys():
-                return None
-            node = node[part]
-        if isinstance(node, tfds.features.Image):
-            return "image", tuple(node.shape)
-        if isinstance(node, tfds.features.Text):
-            return "text", ()
-        if isinstance(node, tfds.features.Tensor):
-            dtype = np.dtype(node.np_dtype)
-            if np.issubdtype(dtype, np.number):
-                return "number", tuple(node.shape)
-            return str(dtype), tuple(node.shape)
-        return type(node).__name__, ()
 
-    _check(spec, str(file), lookup)
+def check_rlds_features(spec, features, file: str | os.PathLike) -> None:
+    """Checks a declaration against a tfds dataset's ``FeaturesDict`` (its ``features.json``)."""
+    _check(spec, str(file), lambda key: rlds_feature(features, key))
 
 
 def check_lerobot_features(spec, features: Mapping[str, Any], file: str | os.PathLike) -> None:

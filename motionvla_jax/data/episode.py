@@ -21,6 +21,12 @@ class StandardEpisode:
     command is the one gripper signal that means the same everywhere). ``images`` holds the primary camera either
     decoded (uint8 [T, H, W, 3]) or as one encoded JPEG/PNG ``bytes`` per step; ``decode_images`` turns the latter
     into the former.
+
+    Optional model inputs (``DatasetSpec.wrist_image_key`` / ``proprio_key``): ``wrist_images``, the wrist camera in
+    the same forms as ``images`` (loaded only when a source is opened with ``wrist=True``), and ``proprio``, the
+    dataset's raw proprio vector float32 [T, S] as stored (e.g. LIBERO's 8-D EEF position, axis-angle, finger
+    positions). ``proprio`` is what the model's state token sees; ``states`` is the standardized pose the motion
+    labeler reads, whose last column (the gripper *command*) must never be a model input.
     """
 
     dataset: str
@@ -30,6 +36,8 @@ class StandardEpisode:
     actions: np.ndarray
     states: np.ndarray | None
     fps: float
+    wrist_images: np.ndarray | tuple[bytes, ...] | None = None
+    proprio: np.ndarray | None = None
 
     def __post_init__(self):
         where = dict(dataset=self.dataset, episode=self.episode)
@@ -58,6 +66,24 @@ class StandardEpisode:
                                  field="image", **where)
         elif not all(isinstance(image, bytes) for image in self.images):
             raise ShapeError("images must be a uint8 array or one encoded bytes object per step", field="image", **where)
+        if self.wrist_images is not None:
+            if len(self.wrist_images) != actions.shape[0]:
+                raise ShapeError(f"{len(self.wrist_images)} wrist images for {actions.shape[0]} actions",
+                                 field="wrist_image", **where)
+            if isinstance(self.wrist_images, np.ndarray):
+                if self.wrist_images.dtype != np.uint8 or self.wrist_images.ndim != 4 or self.wrist_images.shape[-1] != 3:
+                    raise ShapeError(f"wrist images must be uint8 [T, H, W, 3], got {self.wrist_images.dtype} "
+                                     f"{self.wrist_images.shape}", field="wrist_image", **where)
+            elif not all(isinstance(image, bytes) for image in self.wrist_images):
+                raise ShapeError("wrist images must be a uint8 array or one encoded bytes object per step",
+                                 field="wrist_image", **where)
+        if self.proprio is not None:
+            proprio = np.asarray(self.proprio)
+            if proprio.ndim != 2 or proprio.shape[0] != actions.shape[0] or proprio.shape[1] < 1:
+                raise ShapeError(f"proprio must be [T, S] with T = {actions.shape[0]}, got {proprio.shape}",
+                                 field="proprio", **where)
+            _check_finite(proprio, "proprio", where)
+            object.__setattr__(self, "proprio", proprio.astype(np.float32, copy=False))
         if not (np.isfinite(self.fps) and self.fps > 0):
             raise ValueError(f"dataset {self.dataset!r}: fps must be positive, got {self.fps}")
 

@@ -63,5 +63,9 @@ class UnknownDatasetError(ValueError):
     """A dataset name that is not in the registry."""
 
 
+class UnknownInputError(ValueError):
+    """A config uses an optional model input (wrist camera, proprio state) that a dataset does not record."""
+
+
 class DatasetNotFoundError(FileNotFoundError):
     """No prepared dataset at ``DATA_DIR/NAME/VERSION``."""

@@ -79,7 +79,7 @@ class LeRobotSource(Sequence):
     """``StandardEpisode`` per episode of a declared LeRobot v3 dataset at ``DATA_DIR/NAME`` (picklable)."""
 
     def __init__(self, name: str, data_dir: str | os.PathLike, split: str = "train", *, version: str | None = None,
-                 tolerance_s: float = TOLERANCE_S):
+                 tolerance_s: float = TOLERANCE_S, wrist: bool = False):
         del version  # LeRobot datasets are not versioned on disk; accepted so callers treat both sources alike
         self.spec = registry.get(name, data_dir)
         if self.spec.source_format != "lerobot":
@@ -87,6 +87,9 @@ class LeRobotSource(Sequence):
         self.path = Path(data_dir) / name
         self.split = split
         self.tolerance_s = float(tolerance_s)
+        self.wrist = bool(wrist)
+        if self.wrist:
+            self.spec.require_key("wrist_image_key")
         info_file = self.path / "meta" / "info.json"
         if not info_file.is_file():
             raise DatasetNotFoundError(f"{info_file}: missing (expected a LeRobot v3 dataset at {self.path})")
@@ -124,12 +127,16 @@ class LeRobotSource(Sequence):
 
         table = pa.concat_tables([_read_table(f) for f in files], promote_options="default")
         needed = ["episode_index", "length", "data/chunk_index", "data/file_index"]
-        if self.spec.image_key in self.info["features"] and \
-                self.info["features"][self.spec.image_key].get("dtype") == "video":
-            needed += [f"videos/{self.spec.image_key}/{k}" for k in ("chunk_index", "file_index", "from_timestamp")]
+        for key in self._camera_keys():
+            if key in self.info["features"] and self.info["features"][key].get("dtype") == "video":
+                needed += [f"videos/{key}/{k}" for k in ("chunk_index", "file_index", "from_timestamp")]
         out = {name: column_array(table, name, files[0].parent.parent) for name in needed}
         order = np.argsort(out["episode_index"], kind="stable")
         return {k: v[order] for k, v in out.items()}
+
+    def _camera_keys(self) -> tuple[str, ...]:
+        """The image features read: the primary camera, and the wrist camera when opened with ``wrist=True``."""
+        return (self.spec.image_key,) + ((self.spec.wrist_image_key,) if self.wrist else ())
 
     def _read_tasks(self) -> dict[int, str]:
         file = self.path / "meta" / "tasks.parquet"
@@ -181,6 +188,8 @@ class LeRobotSource(Sequence):
         keys = {self.spec.standardize_fn.action.key}
         if self.spec.standardize_fn.state is not None:
             keys.add(self.spec.standardize_fn.state.key)
+        if self.spec.proprio_key is not None:
+            keys.add(self.spec.proprio_key)
         columns = {k: column_array(table, k, data_file)[order] for k in keys}
         timestamps = column_array(table, "timestamp", data_file)[order].astype(np.float64).reshape(-1)
         steps = [{k: v[t] for k, v in columns.items()} for t in range(len(order))]
@@ -191,16 +200,16 @@ class LeRobotSource(Sequence):
                     raise MissingFieldError(f"task_index {int(task)} is not in meta/tasks.parquet", step=t,
                                             field="task_index", file=str(data_file), **where)
                 steps[t]["task"] = self._tasks[int(task)]
-        if self.info["features"][self.spec.image_key].get("dtype") == "image":
-            frames = image_bytes(table, self.spec.image_key, data_file, where)[order]  # encoded PNG/JPEG per frame
-        else:
-            frames = self._frames(ep, timestamps, where)
-        for t, frame in enumerate(frames):
-            steps[t][self.spec.image_key] = frame
+        for key in self._camera_keys():
+            if self.info["features"][key].get("dtype") == "image":
+                frames = image_bytes(table, key, data_file, where)[order]  # encoded PNG/JPEG per frame
+            else:
+                frames = self._frames(ep, timestamps, where, key)
+            for t, frame in enumerate(frames):
+                steps[t][key] = frame
         return {"steps": steps}
 
-    def _frames(self, ep: dict, timestamps: np.ndarray, where: dict) -> np.ndarray:
-        key = self.spec.image_key
+    def _frames(self, ep: dict, timestamps: np.ndarray, where: dict, key: str) -> np.ndarray:
         file = self._template("video_path", video_key=key, chunk_index=int(ep[f"videos/{key}/chunk_index"]),
                               file_index=int(ep[f"videos/{key}/file_index"]))
         wanted = float(ep[f"videos/{key}/from_timestamp"]) + timestamps
@@ -209,7 +218,7 @@ class LeRobotSource(Sequence):
     def __getitem__(self, index: int) -> StandardEpisode:
         episode = self.rows[index % len(self)] if -len(self) <= index < len(self) else index
         raw = self.raw_episode(index)
-        return self.spec.standardize(raw, episode=int(self._episodes["episode_index"][episode]))
+        return self.spec.standardize(raw, episode=int(self._episodes["episode_index"][episode]), wrist=self.wrist)
 
 
 def image_bytes(table, key: str, file: Path, where: dict) -> np.ndarray:

@@ -145,7 +145,8 @@ class PipelineIterator(grain.DatasetIterator):
         self.skips.maybe_log()
         return Batch(images=element["image"], tokens=element["tokens"], lengths=element["length"],
                      loss_mask=element["loss_mask"], actions=element["action"], motion_codes=element["motion_code"],
-                     dataset_index=element["dataset_index"])
+                     dataset_index=element["dataset_index"], wrist_images=element.get("wrist_image"),
+                     state=element.get("state"))
 
     def get_state(self) -> dict[str, Any]:
         data = self._parent.get_state()
@@ -333,22 +334,29 @@ class Pipeline:
 
     @property
     def statistics(self) -> dict[str, Mapping[str, Any]]:
-        """``{dataset: {"action": ...}}`` in the dataset_statistics.json shape, to save with a checkpoint."""
-        return {plan.name: {"action": dict(plan.action_statistics)} for plan in self.plans}
+        """``{dataset: {"action": ...}}`` in the dataset_statistics.json shape, to save with a checkpoint (with
+        ``"state"`` too when the pipeline feeds the proprio state: the policy normalizes its input with it)."""
+        return {plan.name: {"action": dict(plan.action_statistics)}
+                | ({"state": dict(plan.state_statistics)} if plan.state_statistics is not None else {})
+                for plan in self.plans}
 
     def __iter__(self) -> PipelineIterator:
         return iter(self.dataset)
 
 
-def _action_statistics(config: PipelineConfig, name: str, strict: bool) -> Mapping[str, Any]:
+def _statistics_entry(config: PipelineConfig, name: str, strict: bool) -> Mapping[str, Any]:
     from motionvla_jax.data import stats
 
     if config.statistics_path is not None:
         table = stats.load_dataset_statistics(config.statistics_path)
         if name not in table:
             raise KeyError(f"{config.statistics_path}: no statistics for dataset {name!r} (has {sorted(table)})")
-        return table[name]["action"]
-    return stats.dataset_statistics(name, config.data_dir, skip_bad_episodes=not strict)["action"]
+        entry = table[name]
+        if config.state and not isinstance(entry.get("state"), Mapping):
+            raise errors.UnknownInputError(f"{config.statistics_path}: dataset {name!r} has no 'state' statistics "
+                                           "(the raw proprio vector's q01/q99; recompute with `motionvla data stats`)")
+        return entry
+    return stats.dataset_statistics(name, config.data_dir, skip_bad_episodes=not strict)
 
 
 def plan_dataset(config: PipelineConfig, name: str, source: Sequence, counter: skips.SkipCounter) -> DatasetPlan:
@@ -357,6 +365,10 @@ def plan_dataset(config: PipelineConfig, name: str, source: Sequence, counter: s
     from motionvla_jax.data import registry
 
     spec = registry.get(name, config.data_dir)
+    if config.wrist_camera:
+        spec.require_key("wrist_image_key")
+    if config.state:
+        spec.require_key("proprio_key")
     labeler = config.labeler_for(name)
     signal = spec.motion_signal if labeler.signal == "auto" else labeler.signal
     cache = index_cache.cache_file(source, config.split, motion_signal_code(signal))  # holds the signal's q01/q99
@@ -384,16 +396,22 @@ def plan_dataset(config: PipelineConfig, name: str, source: Sequence, counter: s
     if len(built) == 0:
         raise ValueError(f"dataset {name!r} under {config.data_dir}: no usable steps in split {config.split!r} "
                          f"({counter.total(name)} episodes skipped: {counter.summary()})")
-    return DatasetPlan(name=name, fps=float(spec.fps), index=built,
-                       action_statistics=_action_statistics(config, name, config.strict),
+    entry = _statistics_entry(config, name, config.strict)
+    state_statistics = None
+    if config.state:
+        if not isinstance(entry.get("state"), Mapping):
+            raise errors.UnknownInputError(f"dataset {name!r}: no statistics of its proprio vector "
+                                           f"({spec.proprio_key!r}) were computed; is the key in every episode?")
+        state_statistics = entry["state"]
+    return DatasetPlan(name=name, fps=float(spec.fps), index=built, action_statistics=entry["action"],
                        motion_q01=np.asarray(q01, np.float32), motion_q99=np.asarray(q99, np.float32),
-                       motion_signal=signal, labeler=labeler)
+                       motion_signal=signal, labeler=labeler, state_statistics=state_statistics)
 
 
 def _open_sources(config: PipelineConfig, names: Sequence[str]) -> list[Sequence]:
     from motionvla_jax.data.sources import open_dataset
 
-    return [open_dataset(name, config.data_dir, config.split) for name in names]
+    return [open_dataset(name, config.data_dir, config.split, wrist=config.wrist_camera) for name in names]
 
 
 def build_pipeline(
@@ -427,6 +445,11 @@ def build_pipeline(
         raise errors.UnknownDatasetError(f"none of the datasets {config.datasets} is registered")
     opened = [sources[name] for name in names] if sources is not None else _open_sources(config, names)
     plans = tuple(plan_dataset(config, name, source, counter) for name, source in zip(names, opened))
+    if config.state:  # one state token width for the whole mixture
+        widths = {p.name: len(p.state_statistics["q01"]) for p in plans}
+        if len(set(widths.values())) > 1:
+            raise errors.UnknownInputError(f"PipelineConfig.state: the datasets' proprio vectors have different "
+                                           f"lengths {widths}; mix datasets with one state layout")
     weights = config.weights or (1.0,) * len(config.datasets)
     kept_weights = [weights[config.datasets.index(name)] for name in names]
     probabilities = mixture.mixture_weights(kept_weights, [len(p.index) for p in plans],

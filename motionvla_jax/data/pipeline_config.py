@@ -124,6 +124,11 @@ class PipelineConfig:
     prompt_config: PromptConfig = PromptConfig()
     episode_cache: int | None = None  # episodes (+ motion codes) kept per process; None = 2 blocks per dataset
     log_every_s: float = 60.0
+    # Optional model inputs (the model's VLAConfig.wrist_camera / state_dim must agree): the wrist camera of each
+    # dataset (DatasetSpec.wrist_image_key; Batch.wrist_images, augmented like the primary with its own draw) and
+    # its raw proprio vector (DatasetSpec.proprio_key; Batch.state, normalized with the dataset's "state" q01/q99).
+    wrist_camera: bool = False
+    state: bool = False
 
     def __post_init__(self):
         if isinstance(self.datasets, str) or not self.datasets:
@@ -158,6 +163,9 @@ class PipelineConfig:
             raise ValueError(f"PipelineConfig.motion_config must be a {expected.__name__} for method "
                              f"{self.motion_method!r}, got {type(self.motion_config).__name__}")
         object.__setattr__(self, "motion_labelers", _as_labelers(self.motion_labelers, self.datasets))
+        for name in ("wrist_camera", "state"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"PipelineConfig.{name} must be true or false, got {getattr(self, name)!r}")
         if not self.log_every_s > 0:
             raise ValueError(f"PipelineConfig.log_every_s must be > 0, got {self.log_every_s}")
 

@@ -41,6 +41,7 @@ class DatasetPlan:
     motion_q99: np.ndarray
     motion_signal: str = "states"  # the labeler's input, resolved: "states" (the path where recorded) or "actions"
     labeler: MotionLabeler | None = None  # None = PipelineConfig.labeler_for(name)
+    state_statistics: Mapping[str, Any] | None = None  # the "state" entry (raw proprio q01/q99), with config.state
 
 
 class Skipped(NamedTuple):
@@ -185,18 +186,38 @@ class SampleLoader(grain.transforms.RandomMap):
         mask = np.zeros(config.seq_len, bool)
         tokens[:len(prompt)] = prompt.ids
         mask[:len(prompt)] = prompt.loss_mask
+        state = None
+        if config.state:
+            if loaded.proprio is None:
+                raise errors.MissingFieldError("the config uses a proprio state but the episode has none",
+                                               dataset=plan.name, episode=episode, step=step, field="proprio")
+            state = normalize_actions(loaded.proprio[step], plan.state_statistics)
         image = load_image(loaded, step, config.image_size)  # after the cheap checks: decoding costs the most
-        params = image_ops.sample_params(rng, config.augment_config) if config.augment and rng is not None else None
-        return {"image": image_ops.prepare_image(image, config.image_size, params), "tokens": tokens,
-                "length": np.int32(len(prompt)), "loss_mask": mask, "action": action.astype(np.float32),
-                "motion_code": codes[step].astype(np.int8), "dataset_index": np.int32(dataset_index)}
+        augment = config.augment and rng is not None
+        params = image_ops.sample_params(rng, config.augment_config) if augment else None
+        record = {"image": image_ops.prepare_image(image, config.image_size, params), "tokens": tokens,
+                  "length": np.int32(len(prompt)), "loss_mask": mask, "action": action.astype(np.float32),
+                  "motion_code": codes[step].astype(np.int8), "dataset_index": np.int32(dataset_index)}
+        if config.wrist_camera:  # its own augmentation draw, after the primary's (which stays as without a wrist)
+            wrist = load_image(loaded, step, config.image_size, wrist=True)
+            wrist_params = image_ops.sample_params(rng, config.augment_config) if augment else None
+            record["wrist_image"] = image_ops.prepare_image(wrist, config.image_size, wrist_params)
+        if state is not None:
+            record["state"] = state.astype(np.float32)
+        return record
 
 
-def load_image(episode: StandardEpisode, step: int, size: int):
-    """The step's primary image as an RGB PIL image; an undecodable one raises ``ImageDecodeError`` with its place."""
+def load_image(episode: StandardEpisode, step: int, size: int, *, wrist: bool = False):
+    """The step's primary (or wrist) image as an RGB PIL image; an undecodable one raises ``ImageDecodeError`` with
+    its place."""
+    field = "wrist_image" if wrist else "image"
+    images = episode.wrist_images if wrist else episode.images
+    if images is None:
+        raise errors.MissingFieldError("the config uses a wrist camera but the episode was loaded without one",
+                                       dataset=episode.dataset, episode=episode.episode, step=step, field=field)
     try:
-        return image_ops.decode_image(episode.images[step], size)
+        return image_ops.decode_image(images[step], size)
     except (OSError, SyntaxError, ValueError) as err:
-        data = episode.images[step]
+        data = images[step]
         raise errors.ImageDecodeError(f"cannot decode image ({len(data)} bytes): {err}", dataset=episode.dataset,
-                                      episode=episode.episode, step=step, field="image") from None
+                                      episode=episode.episode, step=step, field=field) from None

@@ -16,7 +16,7 @@ import numpy as np
 
 from motionvla_jax.data import transforms as tr
 from motionvla_jax.data.episode import StandardEpisode
-from motionvla_jax.data.errors import EmptyEpisodeError, MissingFieldError, UnknownDatasetError
+from motionvla_jax.data.errors import EmptyEpisodeError, MissingFieldError, UnknownDatasetError, UnknownInputError
 from motionvla_jax.data.steps import StepTable
 
 
@@ -50,6 +50,10 @@ class DatasetSpec:
     declaration: str | None = None
     fingerprint: str = ""
     check_features: Callable[..., None] | None = None
+    # Optional model inputs: the wrist camera (a step image feature) and the raw proprio vector the model's state
+    # token sees (a step vector feature, normalized with its own q01/q99 in data.stats); None = not recorded.
+    wrist_image_key: str | None = None
+    proprio_key: str | None = None
 
     def __post_init__(self):
         if not self.name or not self.versions:
@@ -62,8 +66,11 @@ class DatasetSpec:
             raise ValueError(f"DatasetSpec {self.name!r}: motion_signal must be 'states' or 'actions', got "
                              f"{self.motion_signal!r}")
 
-    def standardize(self, raw_episode: Mapping[str, Any], episode: int | str) -> StandardEpisode:
-        """Raw tfds episode -> ``StandardEpisode``. Raises a ``DataError`` subclass on bad content."""
+    def standardize(self, raw_episode: Mapping[str, Any], episode: int | str, *, wrist: bool = False) -> StandardEpisode:
+        """Raw tfds episode -> ``StandardEpisode``. Raises a ``DataError`` subclass on bad content.
+
+        The proprio vector is read wherever the spec names one (it is small; the statistics need it); the wrist
+        camera only with ``wrist=True`` (``UnknownInputError`` if the spec has none)."""
         steps = StepTable(raw_episode, dataset=self.name, episode=episode)
         out = self.standardize_fn(steps)
         kept = range(len(steps))[out.keep]
@@ -75,8 +82,27 @@ class DatasetSpec:
         if not instruction.strip():
             raise MissingFieldError("language instruction is empty", dataset=self.name, episode=episode,
                                     step=kept[0], field=self.instruction_key)
+        wrist_images = None
+        if wrist:
+            wrist_images = steps.images(self.require_key("wrist_image_key"))[out.keep]
+        proprio = None
+        if self.proprio_key is not None:
+            first = np.asarray(steps.raw(0, self.proprio_key))
+            proprio = steps.array(self.proprio_key, first.shape).reshape(len(steps), -1)[out.keep]
         return StandardEpisode(dataset=self.name, episode=episode, instruction=instruction, images=images,
-                               actions=out.actions, states=out.states, fps=self.fps)
+                               actions=out.actions, states=out.states, fps=self.fps, wrist_images=wrist_images,
+                               proprio=proprio)
+
+    def require_key(self, field: str) -> str:
+        """``wrist_image_key`` / ``proprio_key`` of a dataset a config needs it from; one clear line otherwise."""
+        key = getattr(self, field)
+        if key is None:
+            what = {"wrist_image_key": "wrist camera", "proprio_key": "proprio state"}[field]
+            where = (f"add \"{field}\" to its declaration {self.declaration}" if self.declaration
+                     else "it records none in the registry")
+            raise UnknownInputError(f"dataset {self.name!r}: the config uses a {what} but the dataset has no "
+                                    f"{field} ({where}; docs/own_data.md)")
+        return key
 
     def source_fingerprint(self) -> str:
         """Source text of the standardization (function + shared helpers), part of the statistics cache key."""
@@ -90,7 +116,7 @@ class DatasetSpec:
             from motionvla_jax.data import lerobot
 
             parts.append(inspect.getsource(lerobot))
-        return "".join(parts) + self.fingerprint
+        return "".join(parts) + self.fingerprint + f"|proprio_key={self.proprio_key}"
 
 
 ALL = slice(None)
@@ -184,33 +210,40 @@ def standardize_bridge_orig(steps: StepTable) -> Standardized:
     return Standardized(actions, _state(state[:-1, :3], state[:-1, 3:6], actions), slice(1, len(steps) - 1))
 
 
-def _spec(name, version, fps, image_key, instruction_key, fn, notes="", motion_signal="states"):
+def _spec(name, version, fps, image_key, instruction_key, fn, notes="", motion_signal="states", *, wrist=None,
+          proprio=None):
     return DatasetSpec(name=name, versions=(version,), fps=fps, image_key=image_key, instruction_key=instruction_key,
-                       standardize_fn=fn, notes=notes, motion_signal=motion_signal)
+                       standardize_fn=fn, notes=notes, motion_signal=motion_signal, wrist_image_key=wrist,
+                       proprio_key=proprio)
 
 
 _OXE_INSTRUCTION = "observation/natural_language_instruction"
 _SPECS = [
     _spec("furniture_bench_dataset_converted_externally_to_rlds", "0.1.0", 10, "observation/image",
-          "language_instruction", standardize_furniture_bench, "delta quaternion -> euler; gripper clip + invert"),
+          "language_instruction", standardize_furniture_bench, "delta quaternion -> euler; gripper clip + invert",
+          wrist="observation/wrist_image", proprio="observation/state"),
     _spec("jaco_play", "0.1.0", 10, "observation/image", _OXE_INSTRUCTION, standardize_jaco_play,
-          "no rotation action (zeros); relative gripper -> absolute"),
+          "no rotation action (zeros); relative gripper -> absolute", wrist="observation/image_wrist",
+          proprio="observation/end_effector_cartesian_pos"),
     _spec("taco_play", "0.1.0", 15, "observation/rgb_static", _OXE_INSTRUCTION, standardize_taco_play,
-          "rel_actions_world; gripper clip to [0, 1]"),
+          "rel_actions_world; gripper clip to [0, 1]", wrist="observation/rgb_gripper", proprio="observation/robot_obs"),
     _spec("viola", "0.1.0", 20, "observation/agentview_rgb", _OXE_INSTRUCTION, standardize_viola,
-          "gripper clip + invert; state from the 4x4 EE pose"),
+          "gripper clip + invert; state from the 4x4 EE pose", wrist="observation/eye_in_hand_rgb"),
     _spec("berkeley_autolab_ur5", "0.1.0", 5, "observation/image", _OXE_INSTRUCTION, standardize_berkeley_autolab_ur5,
-          "relative gripper -> absolute"),
+          "relative gripper -> absolute", wrist="observation/hand_image", proprio="observation/robot_state"),
     _spec("stanford_hydra_dataset_converted_externally_to_rlds", "0.1.0", 10, "observation/image",
-          "language_instruction", standardize_stanford_hydra, "gripper invert"),
+          "language_instruction", standardize_stanford_hydra, "gripper invert", wrist="observation/wrist_image",
+          proprio="observation/state"),
     _spec("austin_sailor_dataset_converted_externally_to_rlds", "0.1.0", 20, "observation/image",
-          "language_instruction", standardize_austin_sailor, "gripper clip + invert"),
+          "language_instruction", standardize_austin_sailor, "gripper clip + invert", wrist="observation/wrist_image",
+          proprio="observation/state"),
     *[_spec(f"libero_{suite}_no_noops", "1.0.0", 20, "observation/image", "language_instruction", standardize_libero,
-            "gripper clip + invert; state orientation is axis-angle -> euler; images rotated 180 deg")
+            "gripper clip + invert; state orientation is axis-angle -> euler; images rotated 180 deg",
+            wrist="observation/wrist_image", proprio="observation/state")
       for suite in ("spatial", "object", "goal", "10")],
     _spec("bridge_orig", "1.0.0", 5, "observation/image_0", "language_instruction", standardize_bridge_orig,
           "drop first step; binarize gripper; xyz/rpy relabelled from state deltas; drop last step",
-          motion_signal="actions"),  # its actions are state[t+1] - state[t]: the last kept step keeps its motion
+          motion_signal="actions", proprio="observation/state"),  # its actions are state[t+1] - state[t]: the last kept step keeps its motion
 ]
 _REGISTRY: dict[str, DatasetSpec] = {spec.name: spec for spec in _SPECS}
 
@@ -228,7 +261,8 @@ def standardize_metaworld(steps: StepTable) -> Standardized:
 
 
 _REGISTRY["metaworld_v3"] = _spec("metaworld_v3", "1.0.0", 10, "observation/image", "language_instruction",
-                                  standardize_metaworld, "Meta-World scripted experts, 80 Hz physics at 10 Hz")
+                                  standardize_metaworld, "Meta-World scripted experts, 80 Hz physics at 10 Hz",
+                                  proprio="observation/state")
 
 
 def names() -> tuple[str, ...]:

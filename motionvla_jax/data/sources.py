@@ -299,24 +299,48 @@ class EpisodeSource(Sequence):
 
 
 class StandardSource(Sequence):
-    """``StandardEpisode`` per index of a registered dataset: raw episode + the registry's standardization."""
+    """``StandardEpisode`` per index of a registered dataset: raw episode + the registry's standardization.
+
+    ``wrist=True`` also loads the wrist camera (``DatasetSpec.wrist_image_key``), checked against the dataset's
+    ``features.json`` when opened, so a dataset without it fails with one line instead of every episode skipping.
+    """
 
     def __init__(self, name: str, data_dir: str | os.PathLike, split: str = "train", *, version: str | None = None,
-                 verify_crc: bool = True):
+                 verify_crc: bool = True, wrist: bool = False):
         self.spec = registry.get(name, data_dir)
+        self.wrist = bool(wrist)
+        if self.wrist:
+            self.spec.require_key("wrist_image_key")
         self.raw = EpisodeSource(dataset_dir(name, data_dir, version), split, verify_crc=verify_crc)
         if self.spec.check_features is not None:  # a declared dataset: its declaration against features.json
             self.spec.check_features(self.spec, self.raw.info.features, self.raw.path / "features.json")
+        if self.wrist:
+            check_input_feature(self.spec, self.raw.info.features, "wrist_image_key", "image",
+                                self.raw.path / "features.json")
 
     def __len__(self) -> int:
         return len(self.raw)
 
     def __getitem__(self, index: int) -> StandardEpisode:
-        return self.spec.standardize(self.raw[index], episode=index)
+        return self.spec.standardize(self.raw[index], episode=index, wrist=self.wrist)
+
+
+def check_input_feature(spec, features, field: str, kind: str, file: Path) -> None:
+    """The dataset stores the optional input ``field`` (``wrist_image_key``/``proprio_key``) names, of ``kind``."""
+    from motionvla_jax.data.declared import rlds_feature
+    from motionvla_jax.data.errors import UnknownInputError
+
+    key = spec.require_key(field)
+    found = rlds_feature(features, key)
+    if found is None or found[0] != kind:
+        stored = "no such feature" if found is None else f"a {found[0]} feature {list(found[1])}"
+        raise UnknownInputError(f"{file}: dataset {spec.name!r}: {field} {key!r} should be a step {kind} feature, "
+                                f"the dataset has {stored}")
 
 
 def open_dataset(name: str, data_dir: str | os.PathLike, split: str = "train", **kwargs) -> Sequence[StandardEpisode]:
-    """Standardized episodes of dataset ``name`` under ``data_dir``: tfds layout, or a declared LeRobot dataset."""
+    """Standardized episodes of dataset ``name`` under ``data_dir``: tfds layout, or a declared LeRobot dataset
+    (``wrist=True``: with the wrist camera)."""
     if registry.get(name, data_dir).source_format == "lerobot":
         from motionvla_jax.data.lerobot import LeRobotSource
 

@@ -2,6 +2,8 @@
 
 One pass over the episodes: each is standardized (images stay encoded, never decoded) and only its actions and
 states are kept. ``q01``/``q99`` are ``np.quantile`` over all transitions (REFERENCE_ALGORITHMS.md §2.3).
+``proprio`` summarizes the standardized end-effector states (OpenVLA's shape); ``state``, where the dataset names a
+``proprio_key``, the raw proprio vector the model's optional state token sees (normalized with its q01/q99).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from motionvla_jax.motion.magnitude import MAX_ABS_VALUE
 
 # EEF_POS: six normalized dims, the gripper (absolute 0/1) is not normalized.
 ACTION_NORMALIZATION_MASK = (True, True, True, True, True, True, False)
-CACHE_VERSION = "motionvla-stats-1"
+CACHE_VERSION = "motionvla-stats-2"  # 2: the "state" entry of the raw proprio vector
 
 
 def summarize(values: np.ndarray) -> dict[str, list[float]]:
@@ -34,14 +36,18 @@ def summarize(values: np.ndarray) -> dict[str, list[float]]:
             "q99": np.quantile(values, 0.99, axis=0).tolist()}
 
 
-def compute_statistics(episodes: Iterable[tuple[np.ndarray, np.ndarray | None]],
+def compute_statistics(episodes: Iterable[tuple[np.ndarray, ...]],
                        mask: tuple[bool, ...] = ACTION_NORMALIZATION_MASK) -> dict:
-    """Statistics from (actions [T, 7], states [T, 7] | None) per episode, one entry in the OpenVLA shape."""
-    actions, states = [], []
-    for episode_actions, episode_states in episodes:
+    """Statistics from (actions [T, 7], states [T, 7] | None[, proprio [T, S] | None]) per episode, one entry in
+    the OpenVLA shape; with proprio vectors also a ``state`` entry (mean std min max q01 q99 over them)."""
+    actions, states, proprio_rows = [], [], []
+    for episode in episodes:
+        episode_actions, episode_states = episode[0], episode[1]
         actions.append(np.asarray(episode_actions, np.float32))
         if episode_states is not None:
             states.append(np.asarray(episode_states, np.float32))
+        if len(episode) > 2 and episode[2] is not None:
+            proprio_rows.append(np.asarray(episode[2], np.float32))
     if not actions:
         raise ValueError("no episodes to compute statistics from")
     all_actions = np.concatenate(actions)
@@ -49,8 +55,14 @@ def compute_statistics(episodes: Iterable[tuple[np.ndarray, np.ndarray | None]],
         raise ValueError(f"mask has {len(mask)} entries for {all_actions.shape[1]} action dims")
     # Datasets without an EEF state get zero proprio statistics, as OpenVLA stores them.
     proprio = np.concatenate(states) if states else np.zeros((1, all_actions.shape[1]), np.float32)
-    return {"action": {**summarize(all_actions), "mask": list(mask)}, "proprio": summarize(proprio),
-            "num_transitions": int(all_actions.shape[0]), "num_trajectories": len(actions)}
+    entry = {"action": {**summarize(all_actions), "mask": list(mask)}, "proprio": summarize(proprio),
+             "num_transitions": int(all_actions.shape[0]), "num_trajectories": len(actions)}
+    if proprio_rows:
+        widths = sorted({rows.shape[1] for rows in proprio_rows})
+        if len(widths) != 1:
+            raise ValueError(f"proprio vectors of different lengths {widths} across episodes")
+        entry["state"] = summarize(np.concatenate(proprio_rows))
+    return entry
 
 
 def statistics_key(dataset_path: Path, spec: registry.DatasetSpec, split: str) -> str:
@@ -103,7 +115,7 @@ def dataset_statistics(name: str, data_dir: str | os.PathLike, *, split: str = "
                 continue
             finally:
                 progress.update()
-            yield episode.actions, episode.states
+            yield episode.actions, episode.states, episode.proprio
 
     with progress:
         entry = compute_statistics(episodes())

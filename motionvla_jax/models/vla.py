@@ -1,10 +1,16 @@
 """The VLA: fused DINOv2 + SigLIP patches, projected into Qwen2.5 and inserted after the first text token.
 
-Sequence layout (Prismatic, kept so MiniVLA-style checkpoints stay loadable): ``[token 0] + P patch
+Sequence layout (Prismatic, kept so MiniVLA-style checkpoints stay loadable): ``[token 0] + P prefix
 embeddings + [tokens 1..L-1]``. Text position ``t > 0`` sits at sequence position ``t + P``. Token
 ``t >= 1`` is predicted from the sequence position just before it, ``t + P - 1``: for ``t >= 2`` that is
-text position ``t - 1`` (the batch contract), for ``t = 1`` it is the last patch, as in Prismatic.
+text position ``t - 1`` (the batch contract), for ``t = 1`` it is the last prefix entry, as in Prismatic.
 Token 0 has no predictor, so ``loss_mask[:, 0]`` is ignored. Padding comes from ``lengths`` only.
+
+The prefix (``VLAConfig.prefix_layout``, ``P = VLAConfig.num_patches``) is, in this fixed order: the primary
+camera's patches, then the wrist camera's patches (``wrist_camera=True``: both images go through the same
+towers as one batch and the same projector), then one proprio token (``state_dim > 0``: the normalized state
+vector through ``StateProjector``). Both are off by default, which is the paper's setup: ``P`` is then the
+primary patches alone and the parameters, the random initialization and the logits are unchanged.
 """
 
 from __future__ import annotations
@@ -19,6 +25,7 @@ from flax import nnx
 
 from motionvla_jax.models.config_base import ConfigMixin
 from motionvla_jax.models.fused import FusedBackbone, check_fusable
+from motionvla_jax.models.layers import Linear, gelu_exact
 from motionvla_jax.models.projector import Projector
 from motionvla_jax.models.qwen2 import Qwen2, QwenConfig, positions_from_valid
 from motionvla_jax.models.vision import ViTConfig
@@ -40,6 +47,8 @@ class VLAConfig(ConfigMixin):
     action_begin: int = 151665  # first of the action ids (Qwen2.5: <|extra_0|>)
     num_action_tokens: int = 256
     freeze: Freeze = "none"  # "vision": towers frozen (Prismatic vla-train); "none": all trainable (OpenVLA)
+    wrist_camera: bool = False  # a second (wrist) camera through the same towers; its patches follow the primary's
+    state_dim: int = 0  # > 0: a proprio vector of this length, projected into one token after the patches
 
     def __post_init__(self):
         for name, kind in (("llm", QwenConfig), ("dino", ViTConfig), ("siglip", ViTConfig)):
@@ -58,10 +67,33 @@ class VLAConfig(ConfigMixin):
             )
         if self.freeze not in FREEZE_OPTIONS:
             raise ValueError(f"VLAConfig.freeze={self.freeze!r} is not one of {FREEZE_OPTIONS}")
+        if not isinstance(self.wrist_camera, bool):
+            raise ValueError(f"VLAConfig.wrist_camera must be true or false, got {self.wrist_camera!r}")
+        if isinstance(self.state_dim, bool) or not isinstance(self.state_dim, int) or self.state_dim < 0:
+            raise ValueError(f"VLAConfig.state_dim must be an int >= 0 (0 = no proprio token), got {self.state_dim!r}")
+
+    @property
+    def patches_per_image(self) -> int:
+        return self.dino.num_patches
+
+    @property
+    def num_cameras(self) -> int:
+        return 2 if self.wrist_camera else 1
+
+    @property
+    def prefix_layout(self) -> tuple[tuple[str, int], ...]:
+        """``(part, length)`` of the prefix inserted after token 0, in sequence order."""
+        parts = [("primary", self.patches_per_image)]
+        if self.wrist_camera:
+            parts.append(("wrist", self.patches_per_image))
+        if self.state_dim:
+            parts.append(("state", 1))
+        return tuple(parts)
 
     @property
     def num_patches(self) -> int:
-        return self.dino.num_patches
+        """Length of the whole prefix after token 0 (every camera's patches, then the state token)."""
+        return sum(length for _, length in self.prefix_layout)
 
     @property
     def vision_width(self) -> int:
@@ -117,6 +149,23 @@ def frozen_filter(config: VLAConfig):
     return nnx.Nothing
 
 
+class StateProjector(nnx.Module):
+    """Normalized proprio vector ``[B, S]`` -> one LLM token ``[B, 1, D]``: ``Linear(S -> D) -> GELU -> Linear(D -> D)``.
+
+    A small MLP rather than one linear map so the token is not confined to an S-dimensional subspace of the
+    embedding space (openpi projects its state with a linear map; the second layer costs D^2 parameters).
+    """
+
+    def __init__(self, state_dim: int, llm_dim: int, *, dtype=jnp.float32, param_dtype=jnp.float32, rngs: nnx.Rngs):
+        common = dict(use_bias=True, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+        self.fc1 = Linear(state_dim, llm_dim, axes=(None, "embed"), **common)
+        self.fc2 = Linear(llm_dim, llm_dim, axes=("embed", None), **common)
+
+    def __call__(self, state: jax.Array) -> jax.Array:
+        h = gelu_exact(self.fc1(state.astype(jnp.float32)))
+        return constrain(self.fc2(h)[:, None, :], ("batch", "length", "embed"))
+
+
 class VLA(nnx.Module):
     def __init__(self, config: VLAConfig, rngs: nnx.Rngs):
         self.config = config
@@ -126,15 +175,47 @@ class VLA(nnx.Module):
             config.vision_width, llm.hidden, dtype=llm.compute_dtype, param_dtype=llm.weight_dtype, rngs=rngs
         )
         self.llm = Qwen2(llm, rngs=rngs)
+        if config.state_dim:  # built last: the other parts draw the same random numbers as without it
+            self.state_projector = StateProjector(config.state_dim, llm.hidden, dtype=llm.compute_dtype,
+                                                  param_dtype=llm.weight_dtype, rngs=rngs)
 
-    def embed_images(self, images: jax.Array) -> jax.Array:
-        """uint8 ``[B, H, W, 3]`` -> projected patches ``[B, P, llm.hidden]``."""
+    def embed_images(self, images: jax.Array, wrist_images: jax.Array | None = None) -> jax.Array:
+        """uint8 ``[B, H, W, 3]`` (and the wrist camera's) -> projected patches ``[B, cameras x patches, llm.hidden]``,
+        primary patches first. Both cameras go through the towers as one batch of 2B images."""
+        batch = images.shape[0]
+        if wrist_images is not None:
+            images = jnp.concatenate([images, wrist_images.astype(images.dtype)], axis=0)
         features = self.vision(images)
         if self.config.freeze == "vision":
             features = jax.lax.stop_gradient(features)  # no backward pass through frozen towers
+        if wrist_images is not None:  # [2B, N, F] -> [B, 2N, F]: primary patches, then wrist patches
+            features = jnp.concatenate([features[:batch], features[batch:]], axis=1)
         return self.projector(features)
 
-    def prefill_embeds(self, images: jax.Array, tokens: jax.Array, lengths: jax.Array) -> tuple[jax.Array, jax.Array]:
+    def check_inputs(self, images, tokens, wrist_images=None, state=None) -> None:
+        """The optional inputs must be given exactly when the config uses them, with the primary image's shapes."""
+        cfg = self.config
+        if cfg.wrist_camera and wrist_images is None:
+            raise VLAInputError("VLA: this model sees a wrist camera (VLAConfig.wrist_camera) but no wrist_images "
+                                "were given (PipelineConfig.wrist_camera / the policy's wrist_image)")
+        if not cfg.wrist_camera and wrist_images is not None:
+            raise VLAInputError("VLA: wrist_images were given but this model has no wrist camera "
+                                "(VLAConfig.wrist_camera is false)")
+        if wrist_images is not None and tuple(wrist_images.shape) != tuple(images.shape):
+            raise VLAInputError(f"VLA wrist_images {tuple(wrist_images.shape)} must have the primary images' shape "
+                                f"{tuple(images.shape)}")
+        if cfg.state_dim and state is None:
+            raise VLAInputError(f"VLA: this model takes a {cfg.state_dim}-D proprio state (VLAConfig.state_dim) but "
+                                "no state was given (PipelineConfig.state / the policy's state)")
+        if not cfg.state_dim and state is not None:
+            raise VLAInputError("VLA: a state was given but this model has no proprio token (VLAConfig.state_dim=0)")
+        if state is not None and tuple(state.shape) != (tokens.shape[0], cfg.state_dim):
+            raise VLAInputError(f"VLA state must be [B, {cfg.state_dim}] = [{tokens.shape[0]}, {cfg.state_dim}], "
+                                f"got {tuple(state.shape)}")
+
+    def prefill_embeds(self, images: jax.Array, tokens: jax.Array, lengths: jax.Array,
+                       wrist_images: jax.Array | None = None,
+                       state: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
         """``(embeds [B, P + L, D], valid [B, P + L])`` of the joint sequence, for ``generate``."""
         if tokens.ndim != 2 or lengths.shape != tokens.shape[:1]:
             raise VLAInputError(f"VLA tokens must be [B, L] and lengths [B], got {tokens.shape} and {lengths.shape}")
@@ -146,30 +227,37 @@ class VLA(nnx.Module):
                 row = int(bad[0])
                 raise VLAInputError(f"VLA lengths[{row}] = {int(np.asarray(lengths)[row])} is outside [1, "
                                     f"{tokens.shape[1]}] (every row needs its first token; none can exceed L)")
-        embeds = insert_after_first(self.llm.embed(tokens), self.embed_images(images))
+        self.check_inputs(images, tokens, wrist_images, state)
+        prefix = self.embed_images(images, wrist_images)
+        if state is not None:
+            prefix = jnp.concatenate([prefix, self.state_projector(state).astype(prefix.dtype)], axis=1)
+        embeds = insert_after_first(self.llm.embed(tokens), prefix)
         patches_valid = jnp.ones((tokens.shape[0], self.config.num_patches), bool)
         valid = insert_after_first(text_valid(tokens, lengths), patches_valid)
         return constrain(embeds, ("batch", "length", "embed")), valid
 
-    def hidden_states(self, images: jax.Array, tokens: jax.Array, lengths: jax.Array) -> jax.Array:
+    def hidden_states(self, images: jax.Array, tokens: jax.Array, lengths: jax.Array,
+                      wrist_images: jax.Array | None = None, state: jax.Array | None = None) -> jax.Array:
         """Final-norm LLM outputs ``[B, P + L, D]`` over the joint sequence."""
-        embeds, valid = self.prefill_embeds(images, tokens, lengths)
+        embeds, valid = self.prefill_embeds(images, tokens, lengths, wrist_images, state)
         hidden, _ = self.llm(embeds, positions_from_valid(valid), valid)
         return hidden
 
-    def __call__(self, images: jax.Array, tokens: jax.Array, lengths: jax.Array) -> jax.Array:
+    def __call__(self, images: jax.Array, tokens: jax.Array, lengths: jax.Array,
+                 wrist_images: jax.Array | None = None, state: jax.Array | None = None) -> jax.Array:
         """float32 logits ``[B, P + L, V]`` at every sequence position."""
-        return self.llm.logits(self.hidden_states(images, tokens, lengths))
+        return self.llm.logits(self.hidden_states(images, tokens, lengths, wrist_images, state))
 
     def target_logits(
-        self, images: jax.Array, tokens: jax.Array, lengths: jax.Array, index: jax.Array | None = None
+        self, images: jax.Array, tokens: jax.Array, lengths: jax.Array, index: jax.Array | None = None, *,
+        wrist_images: jax.Array | None = None, state: jax.Array | None = None,
     ) -> jax.Array:
         """float32 ``[B, L - 1, V]``: row ``t - 1`` predicts ``tokens[:, t]``; computed only where needed.
 
         With ``index`` int ``[B, K]`` (values in ``[0, L - 1)``) only those rows: ``[B, K, V]``, entry ``k``
         predicting ``tokens[b, index[b, k] + 1]``. The vocabulary projection is then paid for K rows, not L - 1.
         """
-        hidden = self.hidden_states(images, tokens, lengths)
+        hidden = self.hidden_states(images, tokens, lengths, wrist_images, state)
         p, length = self.config.num_patches, tokens.shape[1]
         hidden = hidden[:, p : p + length - 1]
         if index is not None:
@@ -225,6 +313,13 @@ def first_targets(mask: jax.Array, max_targets: int) -> tuple[jax.Array, jax.Arr
     return jnp.where(kept, index, 0), kept, dropped
 
 
+def optional_inputs(batch) -> dict[str, jax.Array | None]:
+    """``{"wrist_images", "state"}`` of a ``Batch`` (``None`` where absent), as ``target_logits`` keywords."""
+    wrist, state = getattr(batch, "wrist_images", None), getattr(batch, "state", None)
+    return {"wrist_images": None if wrist is None else jnp.asarray(wrist),
+            "state": None if state is None else jnp.asarray(state)}
+
+
 def loss_fn(model: VLA, batch, *, max_targets: int | None = None) -> tuple[jax.Array, dict[str, jax.Array]]:
     """``(loss, metrics)`` of a ``Batch``: next-token cross-entropy on the masked-in targets only.
 
@@ -240,14 +335,15 @@ def loss_fn(model: VLA, batch, *, max_targets: int | None = None) -> tuple[jax.A
     tokens = jnp.asarray(batch.tokens)
     lengths = jnp.asarray(batch.lengths)
     images = jnp.asarray(batch.images)
+    extra = optional_inputs(batch)
     mask = jnp.asarray(batch.loss_mask)[:, 1:] & text_valid(tokens, lengths)[:, 1:]
     targets = tokens[:, 1:]
     dropped = jnp.zeros((), jnp.int32)
     if max_targets is None:
-        logits = model.target_logits(images, tokens, lengths)
+        logits = model.target_logits(images, tokens, lengths, **extra)
     else:
         index, mask, dropped = first_targets(mask, max_targets)
-        logits = model.target_logits(images, tokens, lengths, index)
+        logits = model.target_logits(images, tokens, lengths, index, **extra)
         targets = jnp.take_along_axis(targets, index, axis=1)
     cfg = model.config
     loss, metrics = token_metrics(

@@ -24,7 +24,7 @@ import numpy as np
 from flax import nnx
 
 from motionvla_jax.data import augment as image_ops
-from motionvla_jax.data.normalize import unnormalize_actions
+from motionvla_jax.data.normalize import normalize_actions, unnormalize_actions
 from motionvla_jax.models.generate import decode_fsm
 from motionvla_jax.motion.text import text_to_code
 from motionvla_jax.policy.grammar import GrammarError, build_grammar, check_motion_text
@@ -67,11 +67,11 @@ class BatchResult:
                             motion_overridden=bool(self.overridden[b]), timing=self.timing)
 
 
-def _policy_step(graphdef, state, images, tokens, lengths, start_states, fsm, key, temperature, *,
-                 max_new_tokens, cache_size, greedy):
-    """Vision towers + projector + prefill + FSM decode as one program."""
+def _policy_step(graphdef, state, images, tokens, lengths, start_states, fsm, key, temperature, wrist_images=None,
+                 proprio=None, *, max_new_tokens, cache_size, greedy):
+    """Vision towers + projector + prefill + FSM decode as one program (wrist images / proprio: None when unused)."""
     model = nnx.merge(graphdef, state)
-    embeds, valid = model.prefill_embeds(images, tokens, lengths)
+    embeds, valid = model.prefill_embeds(images, tokens, lengths, wrist_images, proprio)
     out = decode_fsm(model.llm, embeds, valid, key, temperature, fsm, start_states,
                      max_new_tokens=max_new_tokens, cache_size=cache_size, greedy=greedy)
     return out.tokens, out.num_tokens, out.finished
@@ -131,6 +131,20 @@ class Policy:
         self.temperature = float(temperature)
         self.unnorm_key, self.action_statistics = select_statistics(statistics, unnorm_key)
         self.statistics = statistics
+        self.wrist_camera, self.state_dim = bool(vla.wrist_camera), int(vla.state_dim)
+        if self.wrist_camera != bool(getattr(data, "wrist_camera", False)) \
+                or bool(self.state_dim) != bool(getattr(data, "state", False)):
+            raise PolicyInputError(f"config: the model takes wrist_camera={vla.wrist_camera}, state_dim="
+                                   f"{vla.state_dim}, the data config says wrist_camera="
+                                   f"{getattr(data, 'wrist_camera', False)}, state={getattr(data, 'state', False)}")
+        self.state_statistics = None
+        if self.state_dim:
+            entry = statistics[self.unnorm_key]
+            self.state_statistics = entry.get("state") if isinstance(entry, Mapping) else None
+            if not isinstance(self.state_statistics, Mapping) or len(self.state_statistics.get("q01", ())) \
+                    != self.state_dim:
+                raise PolicyInputError(f"unnorm_key: statistics of {self.unnorm_key!r} lack a {self.state_dim}-D "
+                                       "'state' entry (the proprio q01/q99 the model was trained with)")
         crop_scale = float(data.augment_config.crop_scale)
         trained_crop = bool(data.augment) and crop_scale < 1.0
         self.center_crop = trained_crop if center_crop is None else bool(center_crop)
@@ -189,7 +203,14 @@ class Policy:
             "generates_motion": self.generates_motion, "generates_actions": self.generates_actions,
             "image_size": self.image_size,
             "center_crop": self.center_crop, "crop_scale": self.crop_scale,
-            "cameras": ["primary"], "image_keys": {"primary": "observation/image"},
+            "cameras": ["primary", "wrist"] if self.wrist_camera else ["primary"],
+            "image_keys": {"primary": "observation/image"} | (
+                {"wrist": "observation/wrist_image"} if self.wrist_camera else {}),
+            "state": None if not self.state_dim else {
+                "key": "observation/state", "dim": self.state_dim,
+                "normalization": "bounds_q99 with the unnorm_key dataset's 'state' q01/q99 (the dataset's raw "
+                                 "proprio vector, e.g. LIBERO's EEF position 3, axis-angle 3, finger positions 2)"},
+            "prefix_layout": [[part, length] for part, length in self.model.config.prefix_layout],
             "datasets": list(self.data_config.datasets),
             "unnorm_keys": sorted(self.statistics), "unnorm_key": self.unnorm_key,
             "control_hz": _control_hz(self.unnorm_key),
@@ -217,6 +238,25 @@ class Policy:
             raise PolicyInputError(f"{field} must be uint8 [H, W, 3], got {array.dtype} {list(array.shape)}")
         return image_ops.prepare_image(image_ops.decode_image(np.ascontiguousarray(array)), self.image_size,
                                        self._crop)
+
+    def prepare_state(self, state, *, field: str = "state") -> np.ndarray:
+        """The raw proprio vector [S] -> float32 [S] normalized with the training statistics (as the pipeline does)."""
+        array = np.asarray(state)
+        if array.ndim != 1 or array.shape[0] != self.state_dim or array.dtype.kind not in "fiu":
+            raise PolicyInputError(f"{field} must be a numeric [{self.state_dim}] vector (the dataset's proprio "
+                                   f"state), got {array.dtype} {list(array.shape)}")
+        if not np.all(np.isfinite(array)):
+            raise PolicyInputError(f"{field} holds non-finite values {array.tolist()}")
+        return normalize_actions(array.astype(np.float32), self.state_statistics)
+
+    def check_observation(self, wrist_image, state, *, wrist_field: str = "wrist_image",
+                          state_field: str = "state") -> None:
+        """The optional inputs this checkpoint needs are present (inputs it does not use are ignored)."""
+        if self.wrist_camera and wrist_image is None:
+            raise PolicyInputError(f"{wrist_field} is required: this checkpoint sees a wrist camera")
+        if self.state_dim and state is None:
+            raise PolicyInputError(f"{state_field} is required: this checkpoint takes a {self.state_dim}-D "
+                                   "proprio state")
 
     def prompt_ids(self, instruction: str, motion: str | None = None, *, field: str = "instruction") -> np.ndarray:
         """The prompt the model continues, built by the training prompt code."""
@@ -254,15 +294,20 @@ class Policy:
             raise PolicyInputError(str(err)) from None
 
     # ---- inference ------------------------------------------------------------------------------------------------
-    def infer(self, image, instruction: str, *, motion: str | None = None,
+    def infer(self, image, instruction: str, *, motion: str | None = None, wrist_image=None, state=None,
               temperature: float | None = None) -> PolicyResult:
-        """One control step. ``motion``: a motion phrase to condition the action on (generation of motion skipped)."""
+        """One control step. ``motion``: a motion phrase to condition the action on (generation of motion skipped).
+        ``wrist_image`` (uint8 [H, W, 3]) and ``state`` (the raw proprio vector): required where the checkpoint
+        uses them (``metadata["cameras"]``, ``metadata["state"]``), prepared exactly as in training."""
         motion = self.check_motion(motion, None)
-        return self._run([image], [instruction], [motion], temperature, single=True).row(0)
+        self.check_observation(wrist_image, state)
+        return self._run([image], [instruction], [motion], temperature, single=True,
+                         wrist_images=None if wrist_image is None else [wrist_image],
+                         states=None if state is None else [state]).row(0)
 
     def infer_batch(self, images, instructions: Sequence[str], motions: Sequence[str | None] | None = None, *,
-                    temperature: float | None = None) -> BatchResult:
-        """B control steps at once (one compiled program per batch size)."""
+                    wrist_images=None, states=None, temperature: float | None = None) -> BatchResult:
+        """B control steps at once (one compiled program per batch size); ``wrist_images`` / ``states``: B each."""
         if isinstance(instructions, str):
             raise PolicyInputError("instructions must be a sequence of str, one per image")
         batch = len(instructions)
@@ -273,9 +318,15 @@ class Policy:
         if len(motions) != batch:
             raise PolicyInputError(f"motions ({len(motions)}) must have one entry (text or None) per image ({batch})")
         motions = [self.check_motion(m, b) for b, m in enumerate(motions)]
-        return self._run(images, list(instructions), motions, temperature, single=False)
+        self.check_observation(wrist_images, states, wrist_field="wrist_images", state_field="states")
+        for name, values in (("wrist_images", wrist_images), ("states", states)):
+            if values is not None and len(values) != batch:
+                raise PolicyInputError(f"{name} ({len(values)}) must have one entry per image ({batch})")
+        return self._run(images, list(instructions), motions, temperature, single=False, wrist_images=wrist_images,
+                         states=states)
 
-    def _run(self, images, instructions, motions, temperature, *, single: bool) -> BatchResult:
+    def _run(self, images, instructions, motions, temperature, *, single: bool, wrist_images=None,
+             states=None) -> BatchResult:
         t0 = time.perf_counter()
         temperature = self.temperature if temperature is None else float(temperature)
         if not temperature >= 0:
@@ -283,6 +334,14 @@ class Policy:
         batch = len(instructions)
         pixels = np.stack([self.prepare_image(im, field="image" if single else f"images[{b}]")
                            for b, im in enumerate(images)])
+        wrist = None
+        if self.wrist_camera:
+            wrist = jnp.asarray(np.stack([self.prepare_image(im, field="wrist_image" if single else f"wrist_images[{b}]")
+                                          for b, im in enumerate(wrist_images)]))
+        proprio = None
+        if self.state_dim:
+            proprio = jnp.asarray(np.stack([self.prepare_state(v, field="state" if single else f"states[{b}]")
+                                            for b, v in enumerate(states)]))
         prompts = [self.checked_prompt(instruction, motion, field="instruction" if single else f"instructions[{b}]")
                    for b, (instruction, motion) in enumerate(zip(instructions, motions))]
         width = self.padded_length(max(len(ids) for ids in prompts))
@@ -299,7 +358,7 @@ class Policy:
         greedy = temperature == 0.0
         out_tokens, counts, finished = self._program(width, greedy)(
             self._state, jnp.asarray(pixels), jnp.asarray(tokens), jnp.asarray(lengths), jnp.asarray(starts),
-            self._fsm, key, jnp.float32(max(temperature, 1e-6)))
+            self._fsm, key, jnp.float32(max(temperature, 1e-6)), wrist, proprio)
         out_tokens, counts, finished = np.asarray(out_tokens), np.asarray(counts), np.asarray(finished)
         t2 = time.perf_counter()
         if not finished.all():  # the cap is the grammar's longest path, so this means a broken machine

@@ -190,6 +190,10 @@ class PolicyServer:
             try:
                 self.policy.checked_prompt(job.request.prompt, self.policy.check_motion(job.request.motion),
                                            field="prompt")
+                self.policy.check_observation(job.request.wrist_image, job.request.state,
+                                              wrist_field=repr(wire.WRIST_KEY), state_field=repr(wire.STATE_KEY))
+                if self.policy.state_dim:  # its length and values (the wire checked the images' dtype and shape)
+                    self.policy.prepare_state(job.request.state, field=repr(wire.STATE_KEY))
                 good.append(i)
             except PolicyInputError as err:
                 outcomes[i] = err
@@ -198,7 +202,10 @@ class PolicyServer:
         rows = [jobs[i].request for i in good]
         pad = (self.config.max_batch - len(rows)) if self.config.max_batch > 1 else 0  # one batch shape: no recompiles
         rows = rows + [rows[0]] * pad
-        batch = self.policy.infer_batch([r.image for r in rows], [r.prompt for r in rows], [r.motion for r in rows])
+        batch = self.policy.infer_batch(
+            [r.image for r in rows], [r.prompt for r in rows], [r.motion for r in rows],
+            wrist_images=[r.wrist_image for r in rows] if self.policy.wrist_camera else None,
+            states=[r.state for r in rows] if self.policy.state_dim else None)
         timing = {"infer_ms": batch.timing["infer_ms"], "preprocess_ms": batch.timing["preprocess_ms"]}
         for row, i in enumerate(good):
             outcomes[i] = (batch.row(row), dict(timing))

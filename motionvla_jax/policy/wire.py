@@ -91,6 +91,8 @@ class Request:
     image: np.ndarray  # uint8 [H, W, 3]
     prompt: str
     motion: str | None  # motion override, or None
+    wrist_image: np.ndarray | None = None  # uint8 [H, W, 3], "observation/wrist_image" where sent
+    state: np.ndarray | None = None  # the raw proprio vector, "observation/state" where sent
 
 
 IMAGE_KEY, PROMPT_KEY, MOTION_KEY = "observation/image", "prompt", "motion"
@@ -136,8 +138,8 @@ def parse_request(obj) -> Request:
             raise WireError(f"request lacks {key!r} (keys: {sorted(map(str, obj))[:8]})")
     image = _image(obj[IMAGE_KEY], IMAGE_KEY)
     prompt = _text(obj[PROMPT_KEY], PROMPT_KEY)
-    if WRIST_KEY in obj:
-        _image(obj[WRIST_KEY], WRIST_KEY)
+    wrist = _image(obj[WRIST_KEY], WRIST_KEY) if WRIST_KEY in obj else None
+    state = None
     if STATE_KEY in obj:
         state = obj[STATE_KEY]
         if not isinstance(state, np.ndarray) or state.dtype.kind not in "fiu" or state.ndim != 1:
@@ -146,4 +148,4 @@ def parse_request(obj) -> Request:
     motion = None
     if obj.get(MOTION_KEY) is not None:
         motion = _text(obj[MOTION_KEY], MOTION_KEY, allow_empty=True) or None
-    return Request(image=image, prompt=prompt, motion=motion)
+    return Request(image=image, prompt=prompt, motion=motion, wrist_image=wrist, state=state)
