@@ -170,6 +170,12 @@ def physical(args) -> int:
                   f"±0.1 s {a['tol']:6.1%} over-seg {a['overseg']:.2f} | fixed tuned per source exact "
                   f"{f['exact']:6.1%} non-stop {f['nonstop']:6.1%} over-seg {f['overseg']:.2f} | "
                   f"difference {100 * (a['exact'] - f['exact']):+.1f} points")
+    if "actions" in signals:
+        counts = {name: bench.command_mismatch(src) for name, src in sources.items() if name in bench.TELEOP}
+        total = [sum(c[i] for c in counts.values()) for i in (0, 1)]
+        print("teleop steps whose truth the commands of t-1 .. t+4 contradict (a rough count of what a labeler "
+              "reading the commands cannot see): " + ", ".join(f"{n} {b / s:.1%}" for n, (s, b) in counts.items())
+              + f", pooled {total[1] / total[0]:.1%}")
     if variants:
         print()
         print(f"{'ablation (adaptive, exact match)':<48} " + " ".join(f"{s + ' teleop':>15} {s + ' all':>12}"

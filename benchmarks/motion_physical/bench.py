@@ -153,3 +153,25 @@ def tuned_fixed(src: Source, signal: str) -> tuple[float, dict]:
         if best is None or acc["exact"] > best[1]["exact"]:
             best = (float(rel), acc)
     return best
+
+
+def command_mismatch(src: Source, before: int = 1, after: int = 4) -> tuple[int, int]:
+    """(steps, steps where the truth's move words disagree with the commands): a rough count of what no labeler
+    reading the actions can get right. The commands of t - before .. t + after (the controller's lag) are averaged;
+    a step disagrees where an axis the truth names has no command (under 15% of the largest commanded axis, or
+    nothing commanded at all) or the opposite one, or an axis the truth does not name carries most of a clear
+    command (over 60% of the largest, which is over 0.15 of the command range)."""
+    steps = bad = 0
+    for actions, truth in zip(src.actions, src.truth):
+        n = len(truth)
+        csum = np.concatenate([np.zeros((1, 3)), np.cumsum(actions[:, :3], axis=0)])
+        lo, hi = np.clip(np.arange(n) - before, 0, n), np.clip(np.arange(n) + after + 1, 0, n)
+        mean = (csum[hi] - csum[lo]) / (hi - lo)[:, None]
+        big = np.abs(mean).max(axis=1) + 1e-12
+        named = truth[:, :3] != 0
+        silent = (np.sign(mean) != truth[:, :3]) | (np.abs(mean) < 0.15 * big[:, None]) | (big[:, None] < 0.03)
+        extra = (np.abs(mean) > 0.6 * big[:, None]) & (big[:, None] > 0.15)
+        bad += int(np.any(named & silent | ~named & extra, axis=1).sum())
+        steps += n
+    return steps, bad
+
