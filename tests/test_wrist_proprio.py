@@ -337,3 +337,67 @@ def test_libero_client_sends_the_flipped_wrist_frame_and_the_8d_state():
     with pytest.raises(libero.EvalError, match="robot0_eye_in_hand"):
         libero.policy_inputs({k: v for k, v in obs.items() if k != "robot0_eye_in_hand_image"},
                              {"cameras": ["primary", "wrist"]})
+
+
+# ---- a declared LeRobot dataset with a wrist video and a proprio key ----------------------------------------------
+
+def test_lerobot_wrist_video_and_proprio_through_the_pipeline(tmp_path):
+    av = pytest.importorskip("av")
+    pa = pytest.importorskip("pyarrow")
+    import json
+
+    import pyarrow.parquet as pq
+    from test_lerobot import DECLARATION, FPS, LENGTHS, NAME, write_lerobot
+
+    from motionvla_jax.data import declared
+    from motionvla_jax.data.lerobot import LeRobotSource
+
+    _, state = write_lerobot(tmp_path, np.random.default_rng(0))
+    base, wrist_key = tmp_path / NAME, "observation.images.wrist"
+    video_dir = base / "videos" / wrist_key / "chunk-000"
+    video_dir.mkdir(parents=True)
+    total = sum(LENGTHS)
+    with av.open(str(video_dir / "file-000.mp4"), "w") as container:  # its own frames: 240 - 9 i (the front's 20 + 9 i)
+        stream = container.add_stream("libx264", rate=FPS, options={"crf": "0", "g": "4"})
+        stream.width = stream.height = 32
+        stream.pix_fmt = "yuv420p"
+        for i in range(total):
+            container.mux(stream.encode(av.VideoFrame.from_ndarray(np.full((32, 32, 3), 240 - 9 * i, np.uint8),
+                                                                   format="rgb24")))
+        container.mux(stream.encode())
+    episodes_file = base / "meta" / "episodes" / "chunk-000" / "file-000.parquet"
+    table = pq.read_table(episodes_file)
+    front = "observation.images.front"
+    for part in ("chunk_index", "file_index", "from_timestamp", "to_timestamp"):
+        table = table.append_column(f"videos/{wrist_key}/{part}", table.column(f"videos/{front}/{part}"))
+    pq.write_table(table, episodes_file)
+    info = json.loads((base / "meta" / "info.json").read_text())
+    info["features"][wrist_key] = info["features"][front]
+    (base / "meta" / "info.json").write_text(json.dumps(info))
+    declaration = base / declared.DECLARATION_FILE
+    declaration.write_text(json.dumps({**DECLARATION, "wrist_image_key": wrist_key, "proprio_key": "observation.state"}))
+
+    episode = LeRobotSource(NAME, tmp_path, wrist=True)[1]
+    start = LENGTHS[0]
+    levels = episode.wrist_images[:, 0, 0, 0].astype(int)  # yuv420 rounds by 1; neighbouring frames differ by 9
+    assert np.abs(levels - (240 - 9 * (start + np.arange(LENGTHS[1])))).max() <= 2
+    np.testing.assert_allclose(episode.proprio, state[start:])
+    assert LeRobotSource(NAME, tmp_path)[1].wrist_images is None  # the wrist video is decoded only when asked for
+    config = PipelineConfig(datasets=(NAME,), data_dir=str(tmp_path), stage="finetune", batch_size=4, seq_len=96,
+                            image_size=28, augment=False, shuffle=False, wrist_camera=True, state=True, strict=True)
+    built = pipeline.build_pipeline(config, process_index=0, process_count=1)
+    batch = next(iter(built))
+    assert batch.wrist_images.shape == (4, 28, 28, 3) and batch.state.shape == (4, 7)
+    for b, (_, ep, step) in enumerate(np.asarray(built.rows[:4])):
+        row = (start if ep == 1 else 0) + int(step)
+        assert abs(int(batch.wrist_images[b, 14, 14, 0]) - (240 - 9 * row)) <= 2
+        np.testing.assert_allclose(batch.state[b], normalize_actions(state[row], built.statistics[NAME]["state"]),
+                                   atol=1e-6)
+    # a declared key the dataset does not store: one line naming the declaration's key and info.json
+    declaration.write_text(json.dumps({**DECLARATION, "wrist_image_key": "observation.images.side"}))
+    with pytest.raises(declared.DeclarationError, match="observation.images.side: declared as the wrist camera") as err:
+        LeRobotSource(NAME, tmp_path, wrist=True)
+    assert len(str(err.value).splitlines()) == 1
+    declaration.write_text(json.dumps(DECLARATION))  # no wrist key declared at all
+    with pytest.raises(UnknownInputError, match=f"'{NAME}'.*add \"wrist_image_key\" to its declaration"):
+        LeRobotSource(NAME, tmp_path, wrist=True)

@@ -95,6 +95,15 @@ class VLAConfig(ConfigMixin):
         """Length of the whole prefix after token 0 (every camera's patches, then the state token)."""
         return sum(length for _, length in self.prefix_layout)
 
+    def check_data(self, data) -> None:
+        """A data config (``PipelineConfig``, read by attribute: models import no data) must feed exactly the
+        optional inputs this model takes; one ``ValueError`` line otherwise."""
+        wrist, state = bool(getattr(data, "wrist_camera", False)), bool(getattr(data, "state", False))
+        if wrist != self.wrist_camera or state != bool(self.state_dim):
+            raise ValueError(f"the model takes wrist_camera={self.wrist_camera}, state_dim={self.state_dim}; the data "
+                             f"config feeds wrist_camera={wrist}, state={state} (set model.wrist_camera = "
+                             "data.wrist_camera, and model.state_dim to the proprio length with data.state)")
+
     @property
     def vision_width(self) -> int:
         return self.dino.width + self.siglip.width

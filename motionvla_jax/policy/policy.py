@@ -132,11 +132,10 @@ class Policy:
         self.unnorm_key, self.action_statistics = select_statistics(statistics, unnorm_key)
         self.statistics = statistics
         self.wrist_camera, self.state_dim = bool(vla.wrist_camera), int(vla.state_dim)
-        if self.wrist_camera != bool(getattr(data, "wrist_camera", False)) \
-                or bool(self.state_dim) != bool(getattr(data, "state", False)):
-            raise PolicyInputError(f"config: the model takes wrist_camera={vla.wrist_camera}, state_dim="
-                                   f"{vla.state_dim}, the data config says wrist_camera="
-                                   f"{getattr(data, 'wrist_camera', False)}, state={getattr(data, 'state', False)}")
+        try:
+            vla.check_data(data)
+        except ValueError as err:
+            raise PolicyInputError(f"config: {err}") from None
         self.state_statistics = None
         if self.state_dim:
             entry = statistics[self.unnorm_key]
