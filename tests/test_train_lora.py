@@ -256,3 +256,26 @@ def test_lora_configs_that_do_not_fit_the_model_or_the_command_line():
     with pytest.raises(ValueError, match="lora.dropout: must be in"):
         resolve(NAME, ["--lora.dropout", "2"])
     assert resolve(NAME, ["--lora.rank", "8"]).lora.rank == 8
+
+
+def test_finetuning_from_a_base_checkpoint_reuses_its_statistics(run, tmp_path):
+    from motionvla_jax.data import stats
+    from motionvla_jax.policy import Policy
+    from motionvla_jax.train.checkpoint import CheckpointError
+
+    other = tmp_path / "rlds"  # the same robot's data, recorded again: its own statistics differ
+    fixtures.write_fixture(DATASET, other, num_episodes=2, seed=5, num_steps=(8, 10))
+    base = load_inference(run).statistics[DATASET]
+    own = stats.dataset_statistics(DATASET, other)
+    assert own["action"]["q99"] != base["action"]["q99"]
+    init = dataclasses.replace(presets.get(NAME).init, kind="checkpoint", checkpoint=str(run),
+                               reuse_statistics=(DATASET,))
+    assert train(config(str(other), steps=1, init=init), str(tmp_path / "stage2")).step == 1
+    policy = Policy.from_checkpoint(str(tmp_path / "stage2"))
+    assert policy.statistics[DATASET] == base  # stored in the new checkpoint and used to de-normalize
+    assert policy.action_statistics["q99"] == base["action"]["q99"]
+
+    missing = dataclasses.replace(init, reuse_statistics=(f"{DATASET}=bridge_orig",))
+    with pytest.raises(CheckpointError, match=r"^init\.reuse_statistics: .*/checkpoints/2/assets has no statistics "
+                                              r"for dataset 'bridge_orig' \(wanted for 'libero_spatial_no_noops'"):
+        train(config(str(other), steps=1, init=missing), str(tmp_path / "missing"))

@@ -199,9 +199,8 @@ class InitConfig:
             _fail("init.reuse_statistics", f"statistics come from a base checkpoint: needs init.kind='checkpoint', "
                                            f"got {self.kind!r}")
         for entry in self.reuse_statistics:
-            name, _, base = entry.partition("=")
-            if not isinstance(entry, str) or not name.strip() or (entry.count("=") and not base.strip()) \
-                    or entry.count("=") > 1 or (name.strip() == "*" and "=" in entry):
+            names = entry.split("=") if isinstance(entry, str) else []
+            if len(names) not in (1, 2) or not all(n.strip() for n in names) or (len(names) == 2 and "*" in names):
                 _fail("init.reuse_statistics", f"entries are NAME, NAME=BASE_NAME or *, got {entry!r}")
 
     def statistics_sources(self, datasets: tuple[str, ...]) -> dict[str, str]:
