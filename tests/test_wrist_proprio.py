@@ -174,6 +174,12 @@ def test_missing_or_unexpected_inputs_are_one_line(model_on):
 
 # ---- the data pipeline ----------------------------------------------------------------------------------------------
 
+def _real_vocab_model(seed):
+    """``ON`` on the real vocabulary (151936 rows, action ids at 151665): the pipeline's and policy's token ids."""
+    cfg = ON.replace(llm=ON.llm.replace(vocab=151936), action_begin=QWEN.action_begin)
+    return random_module(lambda: VLA(cfg, nnx.Rngs(0)), seed=seed)
+
+
 def _libero_config(data_dir, **kw):
     args = dict(datasets=(DATASET,), data_dir=data_dir, stage="finetune", image_size=28, seq_len=112, batch_size=2,
                 augment=False, shuffle=False, wrist_camera=True, state=True)
@@ -204,9 +210,7 @@ def test_a_training_step_through_the_real_pipeline(libero_dir):
 
     built = pipeline.build_pipeline(_libero_config(libero_dir, augment=True, shuffle=True))
     batch = jax.tree.map(jnp.asarray, next(iter(built)))
-    base = VLAConfig.preset("tiny", wrist_camera=True, state_dim=STATE_DIM)
-    cfg = base.replace(llm=base.llm.replace(vocab=151936), action_begin=QWEN.action_begin)
-    model = random_module(lambda: VLA(cfg, nnx.Rngs(0)), seed=2)
+    model = _real_vocab_model(seed=2)
     table = {k: jnp.asarray(v) for k, v in statistics_table([built.statistics[DATASET]["action"]]).items()}
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
 
@@ -246,15 +250,9 @@ def test_a_dataset_without_the_input_is_one_line(libero_dir, tmp_path):
 
 # ---- policy and server ----------------------------------------------------------------------------------------------
 
-def _policy_model():
-    base = VLAConfig.preset("tiny", wrist_camera=True, state_dim=STATE_DIM)
-    cfg = base.replace(llm=base.llm.replace(vocab=151936), action_begin=QWEN.action_begin)
-    return random_module(lambda: VLA(cfg, nnx.Rngs(0)), seed=3)
-
-
 @pytest.fixture(scope="module")
 def policy_on():
-    return Policy(_policy_model(), data_config(wrist_camera=True, state=True), STATS_ON)
+    return Policy(_real_vocab_model(seed=3), data_config(wrist_camera=True, state=True), STATS_ON)
 
 
 def _obs(seed):
