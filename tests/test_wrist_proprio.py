@@ -88,6 +88,12 @@ def test_config_validation():
     assert ON.prefix_layout == (("primary", 16), ("wrist", 16), ("state", 1)) and ON.num_patches == 33
     with pytest.raises(ValueError, match="PipelineConfig.state"):
         PipelineConfig(datasets=(DATASET,), data_dir="", state="yes")
+    # a proprio dimension with q01 ~= q99 that still varies is named (a constant one normalizes to 0: no warning)
+    from motionvla_jax.data.stats import narrow_state_dimensions
+
+    lines = narrow_state_dimensions({"q01": [0.0, 1.0, 0.5], "q99": [1.0, 1.0, 0.5], "min": [0.0, 1.0, 0.4],
+                                     "max": [1.0, 1.0, 0.6]})
+    assert len(lines) == 1 and lines[0].startswith("state dimension 2 has q01 ~= q99")
 
 
 # ---- switched on: layout, masks, loss -----------------------------------------------------------------------------

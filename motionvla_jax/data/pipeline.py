@@ -403,6 +403,10 @@ def plan_dataset(config: PipelineConfig, name: str, source: Sequence, counter: s
             raise errors.UnknownInputError(f"dataset {name!r}: no statistics of its proprio vector "
                                            f"({spec.proprio_key!r}) were computed; is the key in every episode?")
         state_statistics = entry["state"]
+        from motionvla_jax.data.stats import narrow_state_dimensions
+
+        for line in narrow_state_dimensions(state_statistics):
+            logger.warning("dataset %s: %s", name, line)
     return DatasetPlan(name=name, fps=float(spec.fps), index=built, action_statistics=entry["action"],
                        motion_q01=np.asarray(q01, np.float32), motion_q99=np.asarray(q99, np.float32),
                        motion_signal=signal, labeler=labeler, state_statistics=state_statistics)

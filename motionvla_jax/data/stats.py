@@ -144,6 +144,17 @@ def narrow_dimensions(entry: dict, *, atol: float = 1e-6, rtol: float = 1e-3) ->
     return out
 
 
+def narrow_state_dimensions(state: dict, *, atol: float = 1e-6, rtol: float = 1e-3) -> list[str]:
+    """The same check for the ``state`` entry (the proprio vector the model's state token sees), minus the dims that
+    never vary (min == max: normalized to 0, harmless)."""
+    out = []
+    for d, (lo, hi, low, high) in enumerate(zip(state["q01"], state["q99"], state["min"], state["max"])):
+        if low != high and abs(hi - lo) <= atol + rtol * max(abs(lo), abs(hi)):
+            out.append(f"state dimension {d} has q01 ~= q99 ({lo:.6g} .. {hi:.6g}) but varies ({low:.6g} .. "
+                       f"{high:.6g}): normalizing the proprio input by this range magnifies noise")
+    return out
+
+
 def warn_narrow_dimensions(name: str, entry: dict, stream) -> list[str]:
     """Prints each narrow dimension of ``entry`` as ``stats NAME: warning: ...``; returns the lines."""
     lines = narrow_dimensions(entry)
