@@ -28,6 +28,10 @@ def register_inspect(subparsers) -> None:
     parser.add_argument("--no-shuffle", action="store_true", help="episodes and steps in order")
     parser.add_argument("--statistics", help="dataset_statistics.json (default: computed once and cached)")
     parser.add_argument("--strict", action="store_true", help="fail on bad data instead of skipping it")
+    parser.add_argument("--wrist-camera", action="store_true",
+                        help="also feed the wrist camera (DatasetSpec.wrist_image_key) and write its image")
+    parser.add_argument("--state", action="store_true",
+                        help="also feed the proprio state (DatasetSpec.proprio_key) and print it normalized")
     parser.set_defaults(func=run_inspect)
 
 
@@ -59,7 +63,7 @@ def run_inspect(args: argparse.Namespace) -> int:
     config = pipeline.PipelineConfig(
         datasets=(args.name,), data_dir=args.data_dir, stage=args.stage, batch_size=1, seq_len=args.seq_len,
         split=args.split, augment=not args.no_augment, seed=args.seed, shuffle=not args.no_shuffle,
-        statistics_path=args.statistics, strict=args.strict)
+        statistics_path=args.statistics, strict=args.strict, wrist_camera=args.wrist_camera, state=args.state)
     pipe = pipeline.build_pipeline(config, process_index=0, process_count=1)
     tokenizer = load_qwen_tokenizer(config.tokenizer_path)
     actions = ActionTokenizer()
@@ -91,6 +95,13 @@ def run_inspect(args: argparse.Namespace) -> int:
             bins = [round(float(v), 4) for v in actions.decode(action_ids)]
             print(f"action tokens {action_ids.tolist()} -> bins {bins}")
         print(f"image {image_path} ({batch.images.shape[1]}x{batch.images.shape[2]})")
+        if batch.wrist_images is not None:
+            wrist_path = out_dir / f"{args.name}_{i}_wrist.png"
+            with atomic.atomic_path(wrist_path, ".png") as tmp:
+                Image.fromarray(batch.wrist_images[0]).save(tmp, format="PNG")
+            print(f"wrist image {wrist_path}")
+        if batch.state is not None:
+            print(f"state, normalized with the dataset's 'state' q01/q99 {[round(float(v), 4) for v in batch.state[0]]}")
         print(mark_targets(decoded_runs(tokenizer, tokens, mask)))
     it.close()
     print(f"targets are marked with double square brackets; {pipe.skips.summary()}")
