@@ -6,6 +6,9 @@ prompt through ``tokens.PromptBuilder`` with the checkpoint's prompt config and 
 ``tokens.ActionTokenizer`` and the de-normalization through ``data.normalize`` with the dataset's statistics.
 Decoding is one jitted program with static shapes (vision, prefill, FSM-constrained KV-cached decode), compiled once
 per batch size; the grammar (``policy.grammar``) makes every output a valid motion phrase and 7 valid action ids.
+A checkpoint with a wrist camera / proprio token (``VLAConfig.wrist_camera`` / ``state_dim``) also takes the wrist
+frame (same image path) and the raw state vector (normalized with the dataset's ``state`` statistics, as
+``data/records.py`` does); its metadata says so, so clients know what to send.
 """
 
 from __future__ import annotations
