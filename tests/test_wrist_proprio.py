@@ -405,3 +405,19 @@ def test_lerobot_wrist_video_and_proprio_through_the_pipeline(tmp_path):
     declaration.write_text(json.dumps(DECLARATION))  # no wrist key declared at all
     with pytest.raises(UnknownInputError, match=f"'{NAME}'.*add \"wrist_image_key\" to its declaration"):
         LeRobotSource(NAME, tmp_path, wrist=True)
+
+
+def test_step_flops_count_every_camera():
+    """MFU must not be under-reported with the wrist camera: both images go through the vision towers."""
+    from motionvla_jax.train import presets
+    from motionvla_jax.train.flops import step_flops
+
+    base = presets.get("tiny-finetune-libero_spatial")
+    wrist = base.replace(model=base.model.replace(wrist_camera=True),
+                         data=dataclasses.replace(base.data, wrist_camera=True))
+
+    def vision_backward(config):  # frozen towers skip their backward pass: the difference is 2 x their forward
+        return step_flops(config) - step_flops(config.replace(model=config.model.replace(freeze="vision")))
+
+    assert vision_backward(base) > 0
+    assert vision_backward(wrist) == pytest.approx(2 * vision_backward(base))

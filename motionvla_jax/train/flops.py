@@ -45,8 +45,10 @@ def step_flops(config: TrainConfig) -> float:
     attention = 2 * seq * q  # scores + weighted values per token, causal (half of 2 x 2 x seq x q)
     targets = config.max_targets or config.data.seq_len
     llm_forward = b * (llm.layers * seq * (2 * matmul + attention) + 2 * targets * llm.hidden * llm.vocab)
-    projector = 2 * b * m.num_patches * (m.vision_width * llm.hidden + 2 * llm.hidden * llm.hidden)
-    vision = _vit_forward(m.dino, b) + _vit_forward(m.siglip, b)
+    # every camera's patches through the towers and the projector; the state token's projector is negligible
+    images = b * m.num_cameras
+    projector = 2 * images * m.patches_per_image * (m.vision_width * llm.hidden + 2 * llm.hidden * llm.hidden)
+    vision = _vit_forward(m.dino, images) + _vit_forward(m.siglip, images)
     vision_factor = 1 if m.freeze == "vision" else 3
     return 3 * (llm_forward + projector) + vision_factor * vision
 
