@@ -421,3 +421,19 @@ def test_step_flops_count_every_camera():
 
     assert vision_backward(base) > 0
     assert vision_backward(wrist) == pytest.approx(2 * vision_backward(base))
+
+
+def test_motion_analysis_feeds_the_wrist_image_and_state(policy_on, libero_dir):
+    from motionvla_jax.analysis import motion_eval
+    from motionvla_jax.data.records import load_image
+
+    pipe = motion_eval.held_out_pipeline(policy_on, libero_dir, "train")
+    report = motion_eval.evaluate_motion(policy_on, pipe, max_samples=2, batch_size=2, progress=False, oracle=False)
+    l1 = []
+    for d, e, s in motion_eval._rows(pipe, 2):  # the plain reference: one call per step with every input
+        episode, _ = pipe.loader.episode(int(d), int(e))
+        result = policy_on.infer(np.asarray(load_image(episode, int(s), 28)), episode.instruction,
+                                 wrist_image=np.asarray(load_image(episode, int(s), 28, wrist=True)),
+                                 state=episode.proprio[int(s)])
+        l1.append(np.abs(result.action - episode.actions[int(s)]).mean())
+    assert report.samples == 2 and report.action_l1 == pytest.approx(np.mean(l1), rel=1e-5)

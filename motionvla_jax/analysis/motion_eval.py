@@ -71,6 +71,7 @@ def evaluate_motion(policy, pipe, *, max_samples: int = 256, batch_size: int = 8
     for start in range(0, len(rows), batch_size):
         chunk = rows[start:start + batch_size]
         images, instructions, codes, actions = [], [], [], []
+        wrists, states = [], []  # the optional inputs, only for a checkpoint that sees them
         kept = []
         for d, e, s in chunk:
             try:
@@ -80,6 +81,10 @@ def evaluate_motion(policy, pipe, *, max_samples: int = 256, batch_size: int = 8
                 continue
             kept.append((d, e, s))
             images.append(np.asarray(load_image(episode, int(s), policy.image_size)))
+            if policy.wrist_camera:
+                wrists.append(np.asarray(load_image(episode, int(s), policy.image_size, wrist=True)))
+            if policy.state_dim:
+                states.append(episode.proprio[int(s)])
             instructions.append(episode.instruction)
             codes.append(labels[int(s)])
             actions.append(episode.actions[int(s)])
@@ -90,7 +95,12 @@ def evaluate_motion(policy, pipe, *, max_samples: int = 256, batch_size: int = 8
         pad = batch_size - real  # one batch shape for the whole run: no recompiles on the last chunk
         images += [images[0]] * pad
         instructions += [instructions[0]] * pad
-        result = policy.infer_batch(images, instructions)
+        extra = {}
+        if wrists:
+            extra["wrist_images"] = wrists + [wrists[0]] * pad
+        if states:
+            extra["states"] = states + [states[0]] * pad
+        result = policy.infer_batch(images, instructions, **extra)
         truth_codes += codes
         truth_actions += actions
         if result.motion_codes is not None:
@@ -99,7 +109,7 @@ def evaluate_motion(policy, pipe, *, max_samples: int = 256, batch_size: int = 8
             pred_actions.append(result.actions[:real])
             if oracle and policy.generates_motion:
                 texts = [code_to_text(c) for c in codes] + [code_to_text(codes[0])] * pad
-                oracle_actions.append(policy.infer_batch(images, instructions, texts).actions[:real])
+                oracle_actions.append(policy.infer_batch(images, instructions, texts, **extra).actions[:real])
     bar.close()
     if not truth_codes:
         raise ValueError(f"dataset {policy.unnorm_key!r}: all {len(rows)} sampled steps were in bad episodes")
