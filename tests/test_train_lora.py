@@ -1,8 +1,8 @@
 """LoRA finetuning on the tiny preset: adapters change nothing at init, a step moves only adapters, the merged model
 equals base + adapters, a LoRA checkpoint loads and serves like any other, resumes, and bad configs are one line.
 
-One real 2-step run (fixture data in LIBERO's schema) is shared by the tests; a persistent compilation cache makes
-the resumed run's compile cheap.
+One real 3-step run (fixture data in LIBERO's schema, checkpoints at steps 2 and 3) is shared by the tests; a
+persistent compilation cache makes the later runs' compiles cheap.
 """
 
 import dataclasses
@@ -47,7 +47,7 @@ def data_dir(tmp_path_factory):
     return str(root)
 
 
-def config(data_dir, steps=2, **changes):
+def config(data_dir, steps=3, **changes):
     base = presets.get(NAME)
     return base.replace(data=dataclasses.replace(base.data, data_dir=data_dir), steps=steps,
                         checkpoint=dataclasses.replace(base.checkpoint, every=2, async_save=False),
@@ -150,18 +150,18 @@ def test_a_step_trains_only_the_adapters_and_saves_the_merged_model(run, data_di
     from motionvla_jax.train import checkpoint as ckpt
 
     with ckpt.manager(run, read_only=True) as mgr:
-        step, restored = ckpt.restore(mgr, params_target=None, state_target=trainer.state_target())
-    assert step == 2
-    adapters = restored[ckpt.STATE]["adapters"]
+        two, three = (ckpt.restore(mgr, params_target=None, state_target=trainer.state_target(), step=step)[1][
+            ckpt.STATE] for step in (2, 3))
+    adapters = three["adapters"]
     # The train state holds the adapters and their AdamW moments only.
     paths = [jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(adapters)]
     assert paths and all("'lora'" in p for p in paths)
-    assert 2 * st.count(adapters) <= st.count(restored[ckpt.STATE]["opt_state"]) <= 2 * st.count(adapters) + 4
+    assert 2 * st.count(adapters) <= st.count(three["opt_state"]) <= 2 * st.count(adapters) + 4
     # Step 1 runs at lr 0 (warmup); step 2 moves every lora_b. lora_a has no gradient while lora_b = 0, so it only
-    # moves at step 3 (test_lora_run_resumes_to_the_same_curve).
-    leaves = zip(jax.tree.leaves(adapters), jax.tree.leaves(fresh), strict=True)
-    moved = [not np.array_equal(a, b) for a, b in leaves]
+    # moves at step 3.
+    moved = [not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(two["adapters"]), jax.tree.leaves(fresh))]
     assert moved == [False, True] * 7
+    assert all(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(adapters), jax.tree.leaves(two["adapters"])))
 
     # The params item: the frozen base bitwise where no adapter sits, base + scale * A @ B where one does.
     loaded = load_inference(run).model
@@ -198,7 +198,7 @@ def test_lora_checkpoint_serves_through_the_policy_and_starts_a_next_stage(run, 
     from motionvla_jax.policy import Policy
 
     policy = Policy.from_checkpoint(str(run))
-    assert policy.step == 2 and policy.metadata["config_name"] == NAME and policy.unnorm_key == DATASET
+    assert policy.step == 3 and policy.metadata["config_name"] == NAME and policy.unnorm_key == DATASET
     image = np.random.default_rng(0).integers(0, 256, (64, 64, 3), dtype=np.uint8)
     result = policy.infer(image, "put the bowl on the plate")
     assert result.action.shape == (7,) and np.all(np.isfinite(result.action))
@@ -214,22 +214,22 @@ def test_lora_checkpoint_serves_through_the_policy_and_starts_a_next_stage(run, 
 
 
 def test_lora_run_resumes_to_the_same_curve(run, data_dir, tmp_path):
-    resumed = tmp_path / "resumed"
-    shutil.copytree(run, resumed)
-    assert train(config(data_dir, steps=3), str(resumed)).step == 3
-    straight = train(config(data_dir, steps=3), str(tmp_path / "straight"))
-    assert straight.step == 3
-    rows = latest_rows(read_metrics(resumed))
-    assert [r["step"] for r in rows] == [1, 2, 3]
-    assert [r["loss"] for r in rows] == [r["loss"] for r in latest_rows(read_metrics(tmp_path / "straight"))]
     from motionvla_jax.train import checkpoint as ckpt
 
-    cfg = config(data_dir, steps=3)
-    target = Trainer(cfg, build_mesh(cfg), num_datasets=1).state_target()
-    with ckpt.manager(resumed, read_only=True) as mgr:
-        two, three = (ckpt.restore(mgr, params_target=None, state_target=target, step=s)[1][ckpt.STATE]["adapters"]
-                      for s in (2, 3))
-    assert all(not np.array_equal(a, b) for a, b in zip(jax.tree.leaves(two), jax.tree.leaves(three)))
+    resumed = tmp_path / "resumed"  # the run as if stopped after its step-2 save
+    shutil.copytree(run, resumed)
+    shutil.rmtree(resumed / "checkpoints" / "3")
+    assert train(config(data_dir), str(resumed)).step == 3  # adapters + AdamW from state, the base from init
+    rows = latest_rows(read_metrics(resumed))
+    assert [r["step"] for r in rows] == [1, 2, 3]
+    assert [r["loss"] for r in rows] == [r["loss"] for r in latest_rows(read_metrics(run))]  # bitwise on CPU
+    target = Trainer(config(data_dir), build_mesh(config(data_dir)), num_datasets=1).state_target()
+    states = []
+    for workdir in (run, resumed):
+        with ckpt.manager(workdir, read_only=True) as mgr:
+            states.append(ckpt.restore(mgr, params_target=None, state_target=target, step=3)[1][ckpt.STATE])
+    for a, b in zip(jax.tree.leaves(states[0]), jax.tree.leaves(states[1]), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 @pytest.mark.parametrize("field, value, message", [
@@ -276,6 +276,6 @@ def test_finetuning_from_a_base_checkpoint_reuses_its_statistics(run, tmp_path):
     assert policy.action_statistics["q99"] == base["action"]["q99"]
 
     missing = dataclasses.replace(init, reuse_statistics=(f"{DATASET}=bridge_orig",))
-    with pytest.raises(CheckpointError, match=r"^init\.reuse_statistics: .*/checkpoints/2/assets has no statistics "
+    with pytest.raises(CheckpointError, match=r"^init\.reuse_statistics: .*/checkpoints/3/assets has no statistics "
                                               r"for dataset 'bridge_orig' \(wanted for 'libero_spatial_no_noops'"):
         train(config(str(other), steps=1, init=missing), str(tmp_path / "missing"))
