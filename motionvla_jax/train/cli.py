@@ -10,6 +10,7 @@ jax starts.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 
 # short flag -> tyro's dotted flag
@@ -94,7 +95,6 @@ def resolve(name: str, overrides: list[str]):
     tyro reports a bad flag in a drawn box on stderr and exits; that is turned into one line (a ``ValueError``
     the CLI prints) naming the flag. ``--help`` prints tyro's help as it is.
     """
-    import contextlib
     import io
 
     import tyro
@@ -106,8 +106,10 @@ def resolve(name: str, overrides: list[str]):
     if not overrides:
         return base
     buffer = io.StringIO()
+    helping = any(a in ("-h", "--help") for a in overrides)
     try:
-        with contextlib.redirect_stderr(buffer), contextlib.redirect_stdout(buffer):
+        with contextlib.redirect_stderr(buffer), contextlib.redirect_stdout(buffer), _console_width(None if helping
+                                                                                                  else 10_000):
             return tyro.cli(TrainConfig, default=base, args=overrides, prog=f"motionvla train {name}",
                             description=f"overrides of preset {name}", console_outputs=True)
     except SystemExit as exit_:
@@ -115,6 +117,23 @@ def resolve(name: str, overrides: list[str]):
             print(buffer.getvalue(), end="")
             raise
         raise ValueError(f"{name}: {_one_line(buffer.getvalue())}") from None
+
+
+@contextlib.contextmanager
+def _console_width(columns: int | None):
+    """tyro's error box at ``columns`` wide, so a message is not wrapped mid-sentence before it is joined into one
+    line (``COLUMNS``, which rich reads, restored afterwards); None leaves the terminal's width (for --help)."""
+    old = os.environ.get("COLUMNS")
+    if columns is not None:
+        os.environ["COLUMNS"] = str(columns)
+    try:
+        yield
+    finally:
+        if columns is not None:
+            if old is None:
+                os.environ.pop("COLUMNS", None)
+            else:
+                os.environ["COLUMNS"] = old
 
 
 def _one_line(text: str) -> str:
