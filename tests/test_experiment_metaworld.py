@@ -59,3 +59,37 @@ def test_ci_experiment_writes_table_results_and_plots(tmp_path):
     assert "Δ Avg." in table and task in table and "w/o motion" in table
     for name in ("success.png", "curves.png", f"strips/{task}.png", f"rollouts/{task}.gif"):
         assert (tmp_path / name).stat().st_size > 1000, name
+
+
+def test_state_variant_feeds_the_hand_state_in_closed_loop(tmp_path):
+    """``--state``: every arm's model takes the proprio token and the closed loop hands it the hand state (a policy
+    that needs a state and does not get one refuses the call, so finishing the episode shows it arrived)."""
+    from pathlib import Path
+
+    from flax import nnx
+    from test_policy import STATS, random_module
+
+    from motionvla_jax.models.vla import VLA
+    from motionvla_jax.policy import Policy
+    from motionvla_jax.sim import evaluate as ev
+    from motionvla_jax.sim import metaworld_env as mw
+
+    config = exp.preset("ci").replace(state=True)
+    cfg = exp.train_config(config, stage="finetune", data_dir=tmp_path, steps=2, name="s")
+    assert cfg.model.state_dim == mw.STATE_DIM and cfg.data.state
+    assert cfg.model.dino.image_size == cfg.data.image_size == config.model_image_size
+    stats = {exp.DATASET: {"action": STATS["libero_spatial_no_noops"]["action"],
+                           "state": {"q01": [-1.0] * 8, "q99": [1.0] * 8, "min": [-2.0] * 8, "max": [2.0] * 8}}}
+    policy = Policy(random_module(lambda: VLA(cfg.model, nnx.Rngs(0))), cfg.data, stats)
+    task = config.target_tasks[0]
+    with mw.MetaWorldEnv(task, image_size=32) as env:
+        episode = ev.run_episode(env, mw.initial_states(task, mw.EVAL_SEED, 1)[0], policy, max_steps=2,
+                                 keep_frames=False)
+    assert episode.steps == 2 and episode.actions.shape == (2, 7)
+    # a finished run of another model (here: without the state token) is not silently reused
+    run = Path(tmp_path) / "run"
+    run.mkdir()
+    plain = exp.train_config(exp.preset("ci"), stage="finetune", data_dir=tmp_path, steps=2, name="s")
+    (run / "config.json").write_text(json.dumps(plain.to_dict()))
+    with pytest.raises(exp.ExperimentError, match="another model"):
+        exp._train(cfg, run)

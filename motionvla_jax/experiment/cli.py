@@ -36,6 +36,8 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--stage1-steps", type=int, help="override the stage-1 steps only (after --steps)")
     parser.add_argument("--eval-episodes", type=int, help="override the closed-loop initial states per task")
     parser.add_argument("--arms", help="comma-separated arms to run (default: the mode's; action_only is required)")
+    parser.add_argument("--state", action="store_true",
+                        help="every arm also sees the hand state (proprio token); default: image + instruction only")
     parser.add_argument("--no-server", action="store_true", help="evaluate every arm in process (no websocket arm)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
@@ -57,6 +59,8 @@ def run(args: argparse.Namespace) -> int:
         config = config.replace(arms=arms, server_arm=server)
     if args.no_server:
         config = config.replace(server_arm=None)
+    if args.state:
+        config = config.replace(state=True)
     metaworld.run(config, args.out, progress=not args.no_progress,
                   compile_cache=os.path.join(os.path.abspath(args.out), ".jax_cache"))
     return 0

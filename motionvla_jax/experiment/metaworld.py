@@ -54,9 +54,13 @@ class ExperimentConfig:
     stage2_steps: int  # the same for every arm
     eval_episodes: int  # closed-loop initial states per target task
     eval_max_steps: int  # policy steps per episode (10 Hz)
-    image_size: int = 64  # rendered and stored; the tiny model sees 28 px
+    image_size: int = 64  # rendered and stored
+    model_image_size: int = 56  # what the tiny model sees (its ViTs' patch grid: 8 x 8 patches of 7 px)
     batch_size: int = 8
-    lr: float = 1e-3
+    lr: float = 3e-3
+    # The proprio token (hand xyz, orientation, finger opening; VLAConfig.state_dim) for every arm. Off by default:
+    # the paper's models see the image and the instruction only.
+    state: bool = False
     arms: tuple[str, ...] = ("motion_pretrain", "from_scratch", "action_only")
     server_arm: str | None = None  # this arm is evaluated through the websocket server + openpi client
     seed: int = 0  # init seed of every arm and first data seed
@@ -64,7 +68,7 @@ class ExperimentConfig:
     def __post_init__(self):
         mw.check_tasks(self.source_tasks + self.target_tasks)
         for name in ("source_episodes", "target_episodes", "stage1_steps", "stage2_steps", "eval_episodes",
-                     "eval_max_steps", "batch_size"):
+                     "eval_max_steps", "batch_size", "model_image_size"):
             if int(getattr(self, name)) < 1:
                 raise ExperimentError(f"experiment {self.mode}: {name} must be >= 1, got {getattr(self, name)}")
         if self.heldout_episodes < 0:
@@ -87,14 +91,15 @@ PRESETS: dict[str, ExperimentConfig] = {
     # CI: data for 2 tasks, a few steps of each stage, one evaluation episode; the whole report is written.
     "ci": ExperimentConfig(mode="ci", source_tasks=_SOURCES[:1], target_tasks=_TARGETS[:1], source_episodes=2,
                            target_episodes=2, heldout_episodes=1, stage1_steps=2, stage2_steps=2, eval_episodes=1,
-                           eval_max_steps=3, image_size=32, batch_size=8),
+                           eval_max_steps=3, image_size=32, model_image_size=28, batch_size=8),
     # The README's main job (`motionvla demo`): minutes on 2 cores.
     "quick": ExperimentConfig(mode="quick", source_tasks=_SOURCES[:3], target_tasks=_TARGETS[:2],
                               source_episodes=8, target_episodes=4, heldout_episodes=2, stage1_steps=40,
-                              stage2_steps=40, eval_episodes=3, eval_max_steps=20, server_arm="action_only"),
+                              stage2_steps=40, eval_episodes=3, eval_max_steps=20, model_image_size=28,
+                              server_arm="action_only"),
     # The real measurement: about an hour on 2 cores.
     "full": ExperimentConfig(mode="full", source_tasks=_SOURCES, target_tasks=_TARGETS, source_episodes=30,
-                             target_episodes=10, heldout_episodes=3, stage1_steps=600, stage2_steps=400,
+                             target_episodes=10, heldout_episodes=3, stage1_steps=600, stage2_steps=1000,
                              eval_episodes=20, eval_max_steps=40, arms=ARMS, server_arm="action_only"),
 }
 
@@ -147,8 +152,13 @@ def train_config(config: ExperimentConfig, *, stage: str, data_dir: Path, steps:
                                seed=config.seed)
     init = (InitConfig(kind="checkpoint", checkpoint=str(init_from), seed=config.seed) if init_from is not None
             else InitConfig(kind="random", seed=config.seed))
+    size = config.model_image_size
+    model = base.model.replace(dino=base.model.dino.replace(image_size=size),
+                               siglip=base.model.siglip.replace(image_size=size),
+                               state_dim=mw.STATE_DIM if config.state else 0)
     return base.replace(
-        name=name, data=data, steps=steps, batch_size=config.batch_size, init=init,
+        name=name, model=model, data=dataclasses.replace(data, image_size=size, state=config.state), steps=steps,
+        batch_size=config.batch_size, init=init,
         optim=dataclasses.replace(base.optim, lr=config.lr),
         checkpoint=dataclasses.replace(base.checkpoint, every=steps, keep=1),
         log=dataclasses.replace(base.log, tensorboard=False),
@@ -160,6 +170,12 @@ def _train(config, workdir: Path) -> Path:
     from motionvla_jax.train.loop import train
 
     done = checkpoint_dir(workdir) / str(config.steps)
+    saved = workdir / "config.json"
+    if saved.is_file():  # a rerun reuses finished runs: only those of the same model (image size, state token, ...)
+        old = json.loads(saved.read_text()).get("model")
+        if old != json.loads(json.dumps(config.to_dict()["model"])):
+            raise ExperimentError(f"{workdir} holds a run of another model (image size, state token or size "
+                                  f"changed); use another --out")
     if not done.is_dir():
         train(config, str(workdir))
     return workdir
@@ -214,7 +230,8 @@ def heldout_motion_accuracy(policy, data_dir: Path, reference) -> dict | None:
         codes = motion.label(motion_signal(episode), reference.fps, reference.q01, reference.q99,
                              method=reference.method)
         for t in range(len(episode)):
-            result = policy.infer(episode.images[t], episode.instruction)
+            extra = {"state": episode.proprio[t]} if policy.state_dim else {}
+            result = policy.infer(episode.images[t], episode.instruction, **extra)
             said.append(motion.text_to_code(result.motion))
             truth.append(codes[t])
     if not said:

@@ -113,8 +113,14 @@ class EvalResult:
 
 def run_episode(env: mw.MetaWorldEnv, init: mw.InitialState, policy, *, max_steps: int,
                 keep_frames: bool, jpeg: bool = True) -> Episode:
-    """One closed-loop episode from ``init``: render, infer, apply the action over 8 physics steps, until success."""
+    """One closed-loop episode from ``init``: render, infer, apply the action over 8 physics steps, until success.
+
+    A policy whose metadata lists a proprio state (``motionvla_client.adapter.state_dim``) gets the hand state
+    before each step, as the dataset recorded it (``sim.generate``)."""
+    from motionvla_client.adapter import state_dim
     from motionvla_client.images import jpeg_roundtrip
+
+    proprio = state_dim(getattr(policy, "metadata", None) or {}) > 0
 
     start = time.perf_counter()
     env.reset(init)
@@ -128,7 +134,7 @@ def run_episode(env: mw.MetaWorldEnv, init: mw.InitialState, policy, *, max_step
         if keep_frames:
             frames.append(image)
         t0 = time.perf_counter()
-        result = policy.infer(image, instruction)
+        result = policy.infer(image, instruction, state=states[-1]) if proprio else policy.infer(image, instruction)
         infer_ms.append(1000 * (time.perf_counter() - t0))
         action = np.asarray(result.action, np.float32).reshape(-1)
         motions.append(str(getattr(result, "motion", "") or ""))
