@@ -437,3 +437,17 @@ def test_motion_analysis_feeds_the_wrist_image_and_state(policy_on, libero_dir):
                                  state=episode.proprio[int(s)])
         l1.append(np.abs(result.action - episode.actions[int(s)]).mean())
     assert report.samples == 2 and report.action_l1 == pytest.approx(np.mean(l1), rel=1e-5)
+
+
+def test_train_config_refuses_a_model_and_data_that_disagree():
+    """Before anything compiles: a model with a wrist camera / state token needs the data to feed them."""
+    from motionvla_jax.train import presets
+    from motionvla_jax.train.config import TrainConfigError
+
+    base = presets.get("tiny-finetune-libero_spatial")
+    for model, data in ((dict(wrist_camera=True), {}), ({}, dict(state=True)), (dict(state_dim=8), {})):
+        with pytest.raises(TrainConfigError, match=r"^data.wrist_camera/data.state: the model takes") as err:
+            base.replace(model=base.model.replace(**model), data=dataclasses.replace(base.data, **data))
+        assert "\n" not in str(err.value)
+    both = base.replace(model=base.model.replace(state_dim=8), data=dataclasses.replace(base.data, state=True))
+    assert both.model.state_dim == 8

@@ -311,6 +311,10 @@ class TrainConfig:
         if self.data.image_size != image:
             _fail("data.image_size", f"{self.data.image_size} differs from the model's image size {image} "
                                      f"(model.dino/siglip.image_size)")
+        try:
+            self.model.check_data(self.data)  # the optional inputs (wrist camera, proprio state) on both sides or neither
+        except ValueError as err:
+            _fail("data.wrist_camera/data.state", str(err))
         if self.data.tokenizer_path is None and self.model.llm.vocab < 151921:
             _fail("model.llm.vocab", f"{self.model.llm.vocab} ids cannot hold the Qwen2.5 tokenizer's 151,921 "
                                      f"(with the 256 action tokens); use 151936")
