@@ -20,3 +20,21 @@ try:
         settings.load_profile("ci")
 except ImportError:  # hypothesis is a test extra; the suite still imports without it
     pass
+
+
+import pytest  # noqa: E402  (after the environment above: nothing here imports jax at collection)
+
+
+@pytest.fixture(scope="module")
+def compile_cache(tmp_path_factory):
+    """jax's persistent compilation cache in a fresh directory for one test module: the module's several runs of
+    the same program compile it once."""
+    import jax
+
+    path = tmp_path_factory.mktemp("jax_cache")
+    old = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    yield path
+    jax.config.update("jax_compilation_cache_dir", old[0])
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", old[1])

@@ -30,17 +30,6 @@ DATASET = "libero_spatial_no_noops"
 
 
 @pytest.fixture(scope="module")
-def compile_cache(tmp_path_factory):
-    path = tmp_path_factory.mktemp("jax_cache")
-    old = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
-    jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    yield path
-    jax.config.update("jax_compilation_cache_dir", old[0])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", old[1])
-
-
-@pytest.fixture(scope="module")
 def data_dir(tmp_path_factory):
     root = tmp_path_factory.mktemp("rlds")
     fixtures.write_fixture(DATASET, root, num_episodes=2, seed=0, num_steps=(8, 10))
