@@ -451,3 +451,10 @@ def test_train_config_refuses_a_model_and_data_that_disagree():
         assert "\n" not in str(err.value)
     both = base.replace(model=base.model.replace(state_dim=8), data=dataclasses.replace(base.data, state=True))
     assert both.model.state_dim == 8
+
+
+def test_serve_warm_up_passes_every_input_the_checkpoint_takes(policy_on):
+    from motionvla_jax.policy.cli import warm_up
+
+    result = warm_up(policy_on, 2)  # a policy with a wrist camera and a state refuses a call without them
+    assert result.actions.shape == (2, 7)

@@ -29,11 +29,23 @@ def register(subparsers) -> None:
     parser.set_defaults(func=_serve)
 
 
+def warm_up(policy, batch: int):
+    """One call at the batch size the server will use, with every input the checkpoint takes (a wrist image, a
+    state): the program clients will run is compiled before the first one arrives."""
+    import numpy as np
+
+    blank = np.zeros((policy.image_size, policy.image_size, 3), np.uint8)
+    extra = {}
+    if policy.wrist_camera:
+        extra["wrist_images"] = [blank] * batch
+    if policy.state_dim:
+        extra["states"] = [np.zeros(policy.state_dim, np.float32)] * batch
+    return policy.infer_batch([blank] * batch, ["pick up the object"] * batch, **extra)
+
+
 def start_server(args):
     """Loads the checkpoint, compiles the step, starts serving in a background thread; returns the server."""
     import logging
-
-    import numpy as np
 
     from motionvla_jax.policy.policy import Policy
     from motionvla_jax.policy.server import PolicyServer, ServerConfig
@@ -44,9 +56,7 @@ def start_server(args):
     policy = Policy.from_checkpoint(args.checkpoint, unnorm_key=args.unnorm_key, step=args.step,
                                     temperature=args.temperature, seed=args.seed)
     server = PolicyServer(policy, config)
-    # Compile before the first client arrives (the batch shape the server will use).
-    blank = np.zeros((policy.image_size, policy.image_size, 3), np.uint8)
-    policy.infer_batch([blank] * args.max_batch, ["pick up the object"] * args.max_batch)
+    warm_up(policy, args.max_batch)  # compile before the first client arrives
     server.start()
     print(f"motionvla serve: {policy.checkpoint} (stage {policy.stage}, unnorm_key {policy.unnorm_key}) on "
           f"ws://{args.host}:{server.port}", flush=True)
