@@ -35,6 +35,9 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, help="override the stage-2 steps (and stage-1 steps) of the mode")
     parser.add_argument("--stage1-steps", type=int, help="override the stage-1 steps only (after --steps)")
     parser.add_argument("--eval-episodes", type=int, help="override the closed-loop initial states per task")
+    parser.add_argument("--max-steps", type=int, help="override the policy steps (10 Hz) per closed-loop episode")
+    parser.add_argument("--target-episodes", type=int,
+                        help="override the demonstrations per target task (stage 2's few)")
     parser.add_argument("--arms", help="comma-separated arms to run (default: the mode's; action_only is required)")
     parser.add_argument("--state", action="store_true",
                         help="every arm also sees the hand state (proprio token); default: image + instruction only")
@@ -51,8 +54,10 @@ def run(args: argparse.Namespace) -> int:
         config = config.replace(stage1_steps=args.steps, stage2_steps=args.steps)
     if args.stage1_steps:
         config = config.replace(stage1_steps=args.stage1_steps)
-    if args.eval_episodes:
-        config = config.replace(eval_episodes=args.eval_episodes)
+    for flag, field in (("eval_episodes", "eval_episodes"), ("max_steps", "eval_max_steps"),
+                        ("target_episodes", "target_episodes")):
+        if getattr(args, flag) is not None:
+            config = config.replace(**{field: getattr(args, flag)})
     if args.arms:
         arms = tuple(a.strip() for a in args.arms.split(",") if a.strip())
         server = config.server_arm if config.server_arm in arms else None
