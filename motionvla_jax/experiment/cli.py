@@ -45,8 +45,8 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
-def run(args: argparse.Namespace) -> int:
-    os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported
+def config_from_args(args: argparse.Namespace):
+    """The mode's preset with the command line's overrides, validated (a bad value is one line naming it)."""
     from motionvla_jax.experiment import metaworld
 
     config = metaworld.preset(args.mode)
@@ -66,6 +66,13 @@ def run(args: argparse.Namespace) -> int:
         config = config.replace(server_arm=None)
     if args.state:
         config = config.replace(state=True)
-    metaworld.run(config, args.out, progress=not args.no_progress,
+    return config
+
+
+def run(args: argparse.Namespace) -> int:
+    os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported
+    from motionvla_jax.experiment import metaworld
+
+    metaworld.run(config_from_args(args), args.out, progress=not args.no_progress,
                   compile_cache=os.path.join(os.path.abspath(args.out), ".jax_cache"))
     return 0
