@@ -83,7 +83,9 @@ class ExperimentConfig:
         return dataclasses.replace(self, **changes)
 
 
-_TARGETS = ("drawer-close-v3", "button-press-topdown-v3", "handle-press-v3")
+# faucet-close pairs with faucet-open among the sources (the same object, the opposite motion), as drawer-close
+# with drawer-open and button-press-topdown with button-press.
+_TARGETS = ("drawer-close-v3", "button-press-topdown-v3", "handle-press-v3", "faucet-close-v3")
 _SOURCES = ("drawer-open-v3", "door-close-v3", "button-press-v3", "window-close-v3", "faucet-open-v3",
             "coffee-button-v3")
 
@@ -100,7 +102,8 @@ PRESETS: dict[str, ExperimentConfig] = {
     # The real measurement: about an hour on 2 cores.
     "full": ExperimentConfig(mode="full", source_tasks=_SOURCES, target_tasks=_TARGETS, source_episodes=30,
                              target_episodes=10, heldout_episodes=3, stage1_steps=600, stage2_steps=1000,
-                             eval_episodes=20, eval_max_steps=40, arms=ARMS, server_arm="action_only"),
+                             eval_episodes=20, eval_max_steps=mw.MAX_POLICY_STEPS, arms=ARMS,
+                             server_arm="action_only"),
 }
 
 

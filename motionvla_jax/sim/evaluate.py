@@ -18,7 +18,6 @@ counterpart of motion accuracy.
 from __future__ import annotations
 
 import dataclasses
-import math
 import sys
 import time
 from collections.abc import Iterator, Sequence
@@ -27,7 +26,7 @@ import numpy as np
 
 from motionvla_jax.sim import metaworld_env as mw
 
-DEFAULT_MAX_STEPS = math.ceil(mw.MAX_SIM_STEPS / mw.SUBSTEPS)  # 63 policy steps = Meta-World's 500 physics steps
+DEFAULT_MAX_STEPS = mw.MAX_POLICY_STEPS
 
 
 @dataclasses.dataclass(frozen=True)

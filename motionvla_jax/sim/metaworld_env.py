@@ -54,6 +54,7 @@ SUBSTEPS = 8  # physics steps per dataset/policy step
 CONTROL_HZ = SIM_HZ / SUBSTEPS  # 10 Hz
 ACTION_SCALE_M = 0.01  # metres of mocap motion per unit of xyz command per physics step
 MAX_SIM_STEPS = 500  # Meta-World's max_path_length
+MAX_POLICY_STEPS = -(-MAX_SIM_STEPS // SUBSTEPS)  # 63 policy steps cover Meta-World's 500 physics steps
 STATE_DIM = 8  # hand xyz, hand quaternion (x, y, z, w) relative to the nominal pose, finger opening
 # Rotation taking world-frame vectors to the standard frame: (x, y, z)_std = (y, -x, z)_world.
 WORLD_TO_STD = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
