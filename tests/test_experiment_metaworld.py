@@ -110,3 +110,14 @@ def test_state_variant_feeds_the_hand_state_in_closed_loop(tmp_path):
     (run / "config.json").write_text(json.dumps(plain.to_dict()))
     with pytest.raises(exp.ExperimentError, match="another model"):
         exp._train(cfg, run)
+
+
+def test_a_preempted_stage_stops_the_experiment(tmp_path, monkeypatch):
+    """SIGTERM ends train() early with its checkpoint saved; the experiment must stop there, not train the next arm
+    from (or evaluate) a half-finished run."""
+    from motionvla_jax.train import loop
+
+    cfg = exp.train_config(exp.preset("ci"), stage="finetune", data_dir=tmp_path, steps=2, name="s")
+    monkeypatch.setattr(loop, "train", lambda config, workdir: loop.TrainResult(workdir, 1, "", preempted=True))
+    with pytest.raises(exp.ExperimentError, match="SIGTERM at step 1 of 2.*rerun the same command"):
+        exp._train(cfg, tmp_path / "run")

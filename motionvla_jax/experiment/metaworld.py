@@ -180,7 +180,10 @@ def _train(config, workdir: Path) -> Path:
             raise ExperimentError(f"{workdir} holds a run of another model (image size, state token or size "
                                   f"changed); use another --out")
     if not done.is_dir():
-        train(config, str(workdir))
+        result = train(config, str(workdir))
+        if result.preempted:  # SIGTERM: the checkpoint is saved; the later arms must not start from a half run
+            raise ExperimentError(f"{workdir.name}: stopped by SIGTERM at step {result.step} of {config.steps}, "
+                                  f"checkpoint saved; rerun the same command to resume")
     return workdir
 
 
