@@ -112,6 +112,16 @@ def test_state_variant_feeds_the_hand_state_in_closed_loop(tmp_path):
         exp._train(cfg, run)
 
 
+def test_a_run_recorded_before_a_model_field_existed_is_the_same_model(tmp_path):
+    model = exp.train_config(exp.preset("ci"), stage="finetune", data_dir=tmp_path, steps=2, name="s").model
+    recorded = json.loads(json.dumps(model.to_dict()))
+    older = {k: v for k, v in recorded.items() if k not in ("wrist_camera", "state_dim")}  # their defaults
+    assert exp._same_model(recorded, model) and exp._same_model(older, model)
+    assert not exp._same_model(older, model.replace(state_dim=8))
+    assert not exp._same_model(dict(recorded, dino=dict(recorded["dino"], image_size=56)), model)
+    assert not exp._same_model(dict(recorded, unknown_field=1), model) and not exp._same_model(None, model)
+
+
 def test_a_preempted_stage_stops_the_experiment(tmp_path, monkeypatch):
     """SIGTERM ends train() early with its checkpoint saved; the experiment must stop there, not train the next arm
     from (or evaluate) a half-finished run."""

@@ -175,8 +175,7 @@ def _train(config, workdir: Path) -> Path:
     done = checkpoint_dir(workdir) / str(config.steps)
     saved = workdir / "config.json"
     if saved.is_file():  # a rerun reuses finished runs: only those of the same model (image size, state token, ...)
-        old = json.loads(saved.read_text()).get("model")
-        if old != json.loads(json.dumps(config.to_dict()["model"])):
+        if not _same_model(json.loads(saved.read_text()).get("model"), config.model):
             raise ExperimentError(f"{workdir} holds a run of another model (image size, state token or size "
                                   f"changed); use another --out")
     if not done.is_dir():
@@ -185,6 +184,17 @@ def _train(config, workdir: Path) -> Path:
             raise ExperimentError(f"{workdir.name}: stopped by SIGTERM at step {result.step} of {config.steps}, "
                                   f"checkpoint saved; rerun the same command to resume")
     return workdir
+
+
+def _same_model(saved: object, model) -> bool:
+    """Whether a run's recorded model config is ``model``. Read through the config type, so a run recorded before a
+    field existed counts as that field's default (the model it trained is the same)."""
+    from motionvla_jax.config_io import ConfigDecodeError, from_dict
+
+    try:
+        return from_dict(type(model), saved) == model
+    except ConfigDecodeError:
+        return False
 
 
 def stage_plan(config: ExperimentConfig, layout: Layout) -> list[tuple[str, object, Path | None]]:
