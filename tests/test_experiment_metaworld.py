@@ -39,16 +39,21 @@ def test_command_line_overrides_reach_the_config(capsys):
     from motionvla_jax.experiment.cli import config_from_args
 
     argv = ["experiment", "metaworld", "--full", "--out", "/x", "--target-episodes", "20", "--max-steps", "63",
-            "--eval-episodes", "5", "--arms", "action_only,from_scratch", "--state"]
+            "--eval-episodes", "5", "--arms", "action_only,from_scratch", "--state", "--target-tasks",
+            "drawer-close-v3, handle-press-v3"]
     config = config_from_args(build_parser("experiment").parse_args(argv))
     assert (config.target_episodes, config.eval_max_steps, config.eval_episodes) == (20, 63, 5)
     assert config.arms == ("action_only", "from_scratch") and config.state
+    assert config.target_tasks == ("drawer-close-v3", "handle-press-v3")
     assert config.server_arm == "action_only"  # the full mode's server arm is still one of the arms
     assert config.source_episodes == exp.preset("full").source_episodes  # what was not named stays the preset's
     # a bad value is one line naming the setting, before any data or training
     assert main(["experiment", "metaworld", "--ci", "--out", "/nonexistent/x", "--max-steps", "0"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "eval_max_steps must be >= 1" in err[0]
+    assert main(["experiment", "metaworld", "--ci", "--out", "/nonexistent/x", "--target-tasks", "drawer-shut"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "drawer-shut" in err[0]
 
 
 @pytest.mark.slow

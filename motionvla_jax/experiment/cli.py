@@ -38,6 +38,7 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-steps", type=int, help="override the policy steps (10 Hz) per closed-loop episode")
     parser.add_argument("--target-episodes", type=int,
                         help="override the demonstrations per target task (stage 2's few)")
+    parser.add_argument("--target-tasks", help="comma-separated target tasks (default: the mode's)")
     parser.add_argument("--arms", help="comma-separated arms to run (default: the mode's; action_only is required)")
     parser.add_argument("--state", action="store_true",
                         help="every arm also sees the hand state (proprio token); default: image + instruction only")
@@ -58,6 +59,8 @@ def config_from_args(args: argparse.Namespace):
                         ("target_episodes", "target_episodes")):
         if getattr(args, flag) is not None:
             config = config.replace(**{field: getattr(args, flag)})
+    if args.target_tasks:
+        config = config.replace(target_tasks=tuple(t.strip() for t in args.target_tasks.split(",") if t.strip()))
     if args.arms:
         arms = tuple(a.strip() for a in args.arms.split(",") if a.strip())
         server = config.server_arm if config.server_arm in arms else None
