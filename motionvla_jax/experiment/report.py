@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from motionvla_client.results import package_versions
-from motionvla_jax.experiment.metaworld import ARM_LABELS, BASELINE, ExperimentConfig, Layout
+from motionvla_jax.experiment.config import ARM_LABELS, BASELINE, ExperimentConfig, Layout
 
 
 def _train_summary(workdir: Path) -> dict:
