@@ -1,4 +1,5 @@
-"""`motionvla experiment metaworld [--quick|--full|--ci] --out OUT` and `motionvla demo --out OUT` (= --quick).
+"""`motionvla experiment metaworld [--quick|--full|--ci|--config FILE] --out OUT`; `motionvla demo --out OUT`
+(= --quick).
 
 Imports nothing heavy at module level: jax, metaworld and the training room load when the command runs.
 """
@@ -19,6 +20,8 @@ def register(subparsers) -> None:
                        ("full", "the real measurement, about an hour on 2 cores"),
                        ("ci", "seconds of training: checks the whole path, numbers mean nothing")):
         modes.add_argument(f"--{mode}", dest="mode", action="store_const", const=mode, help=text)
+    modes.add_argument("--config", metavar="FILE", help="an experiment file instead of a mode "
+                                                       "(configs/experiment/metaworld-*.json or your own copy)")
     _common(mw)
     mw.set_defaults(func=run, mode="quick")
 
@@ -47,10 +50,11 @@ def _common(parser: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace):
-    """The mode's preset with the command line's overrides, validated (a bad value is one line naming it)."""
-    from motionvla_jax.experiment import metaworld
+    """The mode's preset (or ``--config FILE``) with the command line's overrides, validated (a bad value is one
+    line naming it)."""
+    from motionvla_jax.experiment import config as experiment
 
-    config = metaworld.preset(args.mode)
+    config = experiment.load(args.config) if getattr(args, "config", None) else experiment.preset(args.mode)
     if args.steps:
         config = config.replace(stage1_steps=args.steps, stage2_steps=args.steps)
     if args.stage1_steps:

@@ -7,7 +7,9 @@ the other: one-way imports, no circle.
 from __future__ import annotations
 
 import dataclasses
+import os
 from pathlib import Path
+from typing import Any
 
 from motionvla_jax.sim import metaworld_env as mw
 
@@ -62,6 +64,19 @@ class ExperimentConfig:
     def replace(self, **changes) -> ExperimentConfig:
         return dataclasses.replace(self, **changes)
 
+    def to_dict(self) -> dict[str, Any]:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], *, source: str = "experiment config") -> ExperimentConfig:
+        """The inverse of ``to_dict``; an unknown key or a bad value is one line naming ``source`` and the field."""
+        from motionvla_jax.config_io import from_dict
+
+        try:
+            return from_dict(cls, data, source=source)
+        except ValueError as err:
+            raise ExperimentError(str(err)) from None
+
 
 # faucet-close pairs with faucet-open among the sources (the same object, the opposite motion), as drawer-close
 # with drawer-open and button-press-topdown with button-press.
@@ -91,6 +106,14 @@ def preset(mode: str) -> ExperimentConfig:
     if mode not in PRESETS:
         raise ExperimentError(f"unknown experiment mode {mode!r}; known: {', '.join(PRESETS)}")
     return PRESETS[mode]
+
+
+def load(path: str | os.PathLike) -> ExperimentConfig:
+    """An experiment from a JSON file of ``ExperimentConfig``'s fields (``configs/experiment/metaworld-*.json``);
+    a problem is one line naming the file."""
+    from motionvla_jax.atomic import read_json
+
+    return ExperimentConfig.from_dict(read_json(path, error=ExperimentError), source=str(path))
 
 
 # ---- paths -----------------------------------------------------------------------------------------------------

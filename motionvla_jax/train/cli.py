@@ -1,16 +1,16 @@
-"""`motionvla train NAME --workdir DIR [...]`: run, resume, print or AOT-check a named training preset.
+"""`motionvla train NAME|--config FILE --workdir DIR [...]`: run, resume, print or AOT-check a training run.
 
-The preset comes from ``train.presets`` and any field can be overridden by its dotted path with tyro
-(``--optim.lr 1e-5``, ``--data.datasets jaco_play``, ``--model.llm.remat full``); a few everyday flags have short
-forms (``--data-dir``, ``--steps``, ``--mesh data=2,fsdp=2,tensor=2``, ``--log-every``, ``--save-every``).
-Nothing heavy is imported until the command runs, so that ``--aot --devices N`` can size the host platform before
-jax starts.
+The run is a preset of ``train.presets`` (by name) or a run file (``--config configs/train/NAME.json``, or an
+earlier run's ``WORKDIR/config.json``); tyro's preset-selection helper (``tyro.extras.overridable_config_cli``)
+then overrides any field by its dotted path (``--optim.lr 1e-5``, ``--data.datasets jaco_play``,
+``--model.llm.remat full``); a few everyday flags have short forms (``--data-dir``, ``--steps``,
+``--mesh data=2,fsdp=2,tensor=2``, ``--log-every``, ``--save-every``). Nothing heavy is imported until the command
+runs, so that ``--aot --devices N`` can size the host platform before jax starts.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import os
 
 # short flag -> tyro's dotted flag
@@ -18,17 +18,10 @@ SHORTHANDS = {"--data-dir": "--data.data-dir", "--log-every": "--log.every", "--
               "--batch-size": "--batch-size", "--steps": "--steps", "--max-targets": "--max-targets"}
 
 
-def register(groups) -> None:
-    p = groups.add_parser(
-        "train", help="train a named preset (motion pretraining, finetuning, w/o motion) on one CPU or a pod",
-        description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="Any TrainConfig field can follow as --dotted.path VALUE (see --print-config for the names).\n"
-               "Examples:\n"
-               "  motionvla train tiny-finetune-libero_spatial --data-dir D --workdir W\n"
-               "  motionvla train tiny-pretrain-oxe7 --data.datasets jaco_play --data-dir D --workdir W\n"
-               "  motionvla train 3b-finetune-libero_spatial --aot --devices 8\n"
-               "  motionvla train 0.5b-pretrain-oxe7 --print-config --mesh data=2,fsdp=4")
-    p.add_argument("name", nargs="?", help="preset name, {size}-{stage}-{mixture} (see --list)")
+def _own_flags(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """This command's own flags (everything else is a tyro override)."""
+    p.add_argument("--config", metavar="FILE", help="a run file instead of a preset name: configs/train/NAME.json "
+                                                   "or an earlier run's WORKDIR/config.json (or that WORKDIR)")
     p.add_argument("--workdir", help="run directory: config.json, metrics.jsonl, tensorboard/, checkpoints/ "
                                      "(an existing one is resumed)")
     p.add_argument("--mesh", help="device mesh, e.g. data=2,fsdp=2,tensor=2 (one axis may be -1: all the rest)")
@@ -38,8 +31,43 @@ def register(groups) -> None:
                    help="lower and compile the train step without allocating the model; print per-device memory "
                         "and FLOPs")
     p.add_argument("--devices", type=int, help="with --aot: number of devices of the abstract mesh (CPU host devices)")
-    p.add_argument("overrides", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
-    p.set_defaults(func=run)
+    return p
+
+
+def register(groups) -> None:
+    p = groups.add_parser(
+        "train", help="train a named preset (motion pretraining, finetuning, w/o motion) on one CPU or a pod",
+        description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="Any TrainConfig field can follow as --dotted.path VALUE (see --print-config for the names).\n"
+               "Examples:\n"
+               "  motionvla train tiny-finetune-libero_spatial --data-dir D --workdir W\n"
+               "  motionvla train --config configs/train/tiny-pretrain-oxe7.json --data-dir D --workdir W\n"
+               "  motionvla train --config OLD_WORKDIR/config.json --optim.lr 1e-5 --data-dir D --workdir W2\n"
+               "  motionvla train 3b-finetune-libero_spatial --aot --devices 8\n"
+               "  motionvla train 0.5b-pretrain-oxe7 --print-config --mesh data=2,fsdp=4")
+    p.add_argument("name", nargs="?", help="preset name, {size}-{stage}-{mixture} (see --list)")
+    _own_flags(p)
+    p.set_defaults(func=run, overrides=[])
+    _pass_through(p)
+
+
+def _pass_through(parser: argparse.ArgumentParser) -> None:
+    """argparse would stop at the first override it does not know (``--optim.lr``); this group's arguments reach
+    ``run`` as typed instead (``args.overrides``), where its own flags and the preset name are taken out. Only a
+    bare ``--help`` (no preset, no run file) stays argparse's, which lists this command's own flags."""
+    parse = parser.parse_known_args
+
+    def parse_known_args(args=None, namespace=None):
+        args = list(args or [])
+        own, rest = _own_flags(argparse.ArgumentParser(add_help=False)).parse_known_args(args)
+        names_a_run = bool(own.config or (rest and not rest[0].startswith("-")))
+        if not names_a_run and any(a in ("-h", "--help") for a in rest):
+            return parse(args, namespace)
+        namespace, _ = parse([], namespace)
+        namespace.overrides = args
+        return namespace, []
+
+    parser.parse_known_args = parse_known_args
 
 
 def _set_host_devices(count: int) -> None:
@@ -57,26 +85,16 @@ def _set_host_devices(count: int) -> None:
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 
-def _own_flags() -> argparse.ArgumentParser:
-    """This command's own flags, found anywhere among the overrides (argparse stops at the first unknown one)."""
-    p = argparse.ArgumentParser(add_help=False)
-    p.add_argument("--workdir")
-    p.add_argument("--mesh")
-    p.add_argument("--list", action="store_true")
-    p.add_argument("--print-config", action="store_true")
-    p.add_argument("--aot", action="store_true")
-    p.add_argument("--devices", type=int)
-    return p
-
-
 def tyro_args(args: argparse.Namespace) -> list[str]:
-    """The override list for tyro: this command's own flags taken out (into ``args``), short flags expanded and
-    ``--mesh`` split into its axes."""
+    """The override list for tyro: this command's own flags taken out (into ``args``), the preset name too (the
+    first word that is no flag's value, ``args.name``), short flags expanded and ``--mesh`` split into its axes."""
     rest = [a for a in args.overrides if a != "--"]
-    own, rest = _own_flags().parse_known_args(rest)
+    own, rest = _own_flags(argparse.ArgumentParser(add_help=False)).parse_known_args(rest)
     for key, value in vars(own).items():
         if value not in (None, False):
             setattr(args, key, value)
+    if rest and not rest[0].startswith("-") and not getattr(args, "name", None):
+        args.name = rest.pop(0)
     out: list[str] = []
     for token in rest:
         flag, eq, value = token.partition("=")
@@ -89,62 +107,60 @@ def tyro_args(args: argparse.Namespace) -> list[str]:
     return out
 
 
-def resolve(name: str, overrides: list[str]):
-    """The preset ``name`` with tyro overrides applied (validated by the config's own checks).
-
-    tyro reports a bad flag in a drawn box on stderr and exits; that is turned into one line (a ``ValueError``
-    the CLI prints) naming the flag. ``--help`` prints tyro's help as it is.
-    """
-    import io
-
+def resolve(name: str | None, overrides: list[str], *, config_file: str | None = None):
+    """The preset ``name`` (or the run in ``config_file``) with tyro overrides applied, validated by the config's
+    own checks. tyro chooses the run among the registry's presets (``overridable_config_cli``, openpi's pattern);
+    a bad flag or value is one ``ValueError`` line (``reject``); ``--help`` prints tyro's help as it is."""
     import tyro
+    import tyro._errors
 
     from motionvla_jax.train import presets
     from motionvla_jax.train.config import TrainConfig
 
-    base = presets.get(name)
+    if config_file is not None:
+        base = TrainConfig.read(config_file)
+        choices = {base.name: (f"the run in {config_file}", base)}
+    else:
+        if not name:
+            raise ValueError("name a preset (motionvla train --list shows them) or a run file (--config FILE), "
+                             "e.g. tiny-finetune-libero_spatial")
+        base = presets.get(name)  # an unknown name: one line with the near matches
+        choices = {n: (f"preset {n}", presets.get(n)) for n in presets.names()}
     if not overrides:
         return base
-    buffer = io.StringIO()
-    helping = any(a in ("-h", "--help") for a in overrides)
     try:
-        with contextlib.redirect_stderr(buffer), contextlib.redirect_stdout(buffer), _console_width(None if helping
-                                                                                                  else 10_000):
-            return tyro.cli(TrainConfig, default=base, args=overrides, prog=f"motionvla train {name}",
-                            description=f"overrides of preset {name}", console_outputs=True)
-    except SystemExit as exit_:
-        if not exit_.code:
-            print(buffer.getvalue(), end="")
-            raise
-        raise ValueError(f"{name}: {_one_line(buffer.getvalue())}") from None
+        with tyro._errors.on_parse_error(reject):
+            return tyro.extras.overridable_config_cli(choices, prog="motionvla train", args=[base.name, *overrides],
+                                                      description=f"overrides of {base.name}")
+    except _Rejected as err:
+        raise ValueError(f"{base.name}: {err}") from None
 
 
-@contextlib.contextmanager
-def _console_width(columns: int | None):
-    """tyro's error box at ``columns`` wide, so a message is not wrapped mid-sentence before it is joined into one
-    line (``COLUMNS``, which rich reads, restored afterwards); None leaves the terminal's width (for --help)."""
-    old = os.environ.get("COLUMNS")
-    if columns is not None:
-        os.environ["COLUMNS"] = str(columns)
-    try:
-        yield
-    finally:
-        if columns is not None:
-            if old is None:
-                os.environ.pop("COLUMNS", None)
-            else:
-                os.environ["COLUMNS"] = old
+class _Rejected(ValueError):
+    """tyro refused the overrides; the message is the one line the user sees."""
 
 
-def _one_line(text: str) -> str:
-    """The message lines of tyro's error box, joined (frame characters, rules and help pointers dropped)."""
-    keep = []
-    for line in text.splitlines():
-        line = line.strip().strip("│╭╮╰╯─ ").strip()
-        if line and not line.startswith(("For full helptext", "Available subcommands", "data.motion-config")) \
-                and set(line) - set("─━-"):
-            keep.append(line)
-    return "; ".join(keep) or "bad override"
+def reject(event) -> None:
+    """The one error path of the overrides: tyro's parse-error event (``tyro._errors``, tyro pinned in
+    pyproject) as one line naming the flag, raised instead of tyro's drawn box."""
+    import tyro._errors as te
+
+    argument = getattr(event, "argument", None)
+    flag = argument.display_name() if argument is not None else None
+    if isinstance(event, te.UnrecognizedArgs):
+        line = f"unrecognized argument(s) {' '.join(event.tokens)} (motionvla train NAME --print-config shows the fields)"
+    elif isinstance(event, te.InstantiationFailure):
+        line = f"{flag}: {event.message}" if flag else event.message
+    elif isinstance(event, te.InvalidChoice):
+        line = f"{flag}: {event.value!r} is not one of {', '.join(event.choices)}"
+    elif isinstance(event, te.BadValue):
+        line = f"{flag}: " + ("missing value" if event.offending_value is None else
+                               f"does not take the value {event.offending_value!r}")
+    elif isinstance(event, te.MissingArgs):
+        line = "missing " + ", ".join(a.arg.display_name() for a in event.missing_arguments)
+    else:
+        line = f"bad overrides ({type(event).__name__})"
+    raise _Rejected(line)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -157,13 +173,13 @@ def run(args: argparse.Namespace) -> int:
 
         print("\n".join(presets.names()))
         return 0
-    if not args.name:
-        raise ValueError("name a preset (motionvla train --list shows them), e.g. tiny-finetune-libero_spatial")
+    if args.name and args.config:
+        raise ValueError(f"name a preset ({args.name}) or a run file (--config {args.config}), not both")
     if args.aot:
         if not args.devices or args.devices < 1:
             raise ValueError("--aot needs --devices N (the size of the abstract mesh)")
         _set_host_devices(args.devices)
-    config = resolve(args.name, overrides)
+    config = resolve(args.name, overrides, config_file=args.config)
     if args.print_config:
         print(json.dumps(config.to_dict(), indent=2))
         return 0

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import re
 from typing import Any, Literal
 
@@ -357,6 +358,15 @@ class TrainConfig:
             return from_dict(cls, data, source=source)
         except ValueError as err:
             raise TrainConfigError(str(err)) from None
+
+    @classmethod
+    def read(cls, path: str | os.PathLike) -> TrainConfig:
+        """A run file: ``configs/train/NAME.json`` or an earlier run's ``WORKDIR/config.json`` (a workdir names
+        its ``config.json``); a problem is one line naming the file and the field."""
+        from motionvla_jax.atomic import read_json
+
+        path = os.path.join(path, "config.json") if os.path.isdir(path) else path
+        return cls.from_dict(read_json(path, error=TrainConfigError), source=str(path))
 
     def resolved_mesh(self, num_devices: int) -> tuple[int, int, int]:
         return self.mesh.resolve(num_devices)
