@@ -16,7 +16,8 @@ from pathlib import Path
 
 from motionvla_jax import atomic
 from motionvla_jax.progress import progress as make_progress
-from motionvla_jax.data.sources import TFRecordShards, check_shards_inside, open_builder, scan_tfrecord, tfrecord_frame
+from motionvla_jax.data.sources import (TFRecordShards, check_shard_counts, check_shards_exist, check_shards_inside,
+                                         open_builder, scan_tfrecord, tfrecord_frame)
 
 FORMAT_SUFFIX = {"array_record": "array_record", "tfrecord": "tfrecord"}
 
@@ -77,9 +78,13 @@ def convert_tfrecord_to_array_record(src_dir: str | os.PathLike, dst_dir: str | 
     builder = open_builder(src)
     name = builder.info.name
     splits = {s: [str(p) for p in builder.info.splits[s].filepaths] for s in builder.info.splits}
-    for paths in splits.values():
+    for split, paths in splits.items():
         check_shards_inside(src, paths)
-    total = sum(len(scan_tfrecord(p)) for paths in splits.values() for p in paths)
+        check_shards_exist(src, name, split, builder.info.splits[split])
+    counts = {split: [len(scan_tfrecord(p)) for p in paths] for split, paths in splits.items()}
+    for split, split_counts in counts.items():  # a shard emptied or grown is refused, never converted as it is
+        check_shard_counts(src, name, split, builder.info.splits[split], "tfrecord", split_counts)
+    total = sum(sum(split_counts) for split_counts in counts.values())
     lengths: dict[str, list[int]] = {}
     # Built in DST.partial-PID-X and renamed into place at the end: a kill leaves no directory that looks finished.
     with atomic.atomic_dir(dst) as work, make_progress(total, f"convert {name}", every_s=progress_every_s,

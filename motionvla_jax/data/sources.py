@@ -8,6 +8,7 @@ dataset's own ``features.json``. ``StandardSource`` adds the registry's standard
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import struct
@@ -85,6 +86,13 @@ class TFRecordShards:
 
     def __len__(self) -> int:
         return len(self.index)
+
+    def file_counts(self) -> list[int]:
+        """Records per file, in ``paths`` order."""
+        counts = [0] * len(self.paths)
+        for number, _, _ in self.index:
+            counts[number] += 1
+        return counts
 
     def _fd(self, number: int) -> int:
         with self._lock:  # open each file once, even when reader threads race for it
@@ -169,12 +177,83 @@ def open_builder(path: Path):
         file = Path(path) / name
         if not file.is_file():
             raise DatasetNotFoundError(f"{file}: missing (not a prepared tfds dataset directory)")
-        atomic.read_json(file, error=DatasetMetadataError)
+        info = atomic.read_json(file, error=DatasetMetadataError)
+        if name == "dataset_info.json":
+            check_shard_lengths(info, file)
     try:
         return tfds.builder_from_directory(str(path))
     except Exception as err:  # noqa: BLE001 - tfds raises ParseError, ValueError, KeyError, ... for bad metadata
         raise DatasetMetadataError(f"{path}: cannot read the dataset's dataset_info.json/features.json "
                                    f"({type(err).__name__}: {err})") from None
+
+
+MAX_SHARD_LENGTH = 2**63 - 1  # tfds stores shard lengths as int64
+
+
+def check_shard_lengths(info: dict, file: Path) -> None:
+    """Every split of a ``dataset_info.json`` has ``shardLengths``: a non-empty list of record counts (non-negative
+    integers, as JSON numbers or decimal strings), checked before tfds slices by them (``"-3"`` would otherwise be
+    a slicing message naming neither the file nor the dataset, and a missing list an empty split)."""
+    name = info.get("name", "?")
+    splits = info.get("splits", [])
+    if not isinstance(splits, list):
+        raise DatasetMetadataError(f"{file}: dataset {name!r}: 'splits' must be a list, got {type(splits).__name__}")
+    for split in splits:
+        label = split.get("name", "?") if isinstance(split, dict) else "?"
+        lengths = split.get("shardLengths") if isinstance(split, dict) else None
+        if not isinstance(lengths, list) or not lengths:
+            raise DatasetMetadataError(f"{file}: dataset {name!r} split {label!r}: 'shardLengths' must be a non-empty "
+                                       f"list of record counts, one per shard; got {json.dumps(lengths)[:80]}")
+        for k, value in enumerate(lengths):
+            text = str(value) if isinstance(value, (int, str)) and not isinstance(value, bool) else ""
+            if not re.fullmatch(r"[0-9]+", text) or int(text) > MAX_SHARD_LENGTH:
+                raise DatasetMetadataError(f"{file}: dataset {name!r} split {label!r}: shardLengths[{k}] is "
+                                           f"{json.dumps(value)[:40]}, not a record count (an integer from 0 to "
+                                           f"2**63 - 1)")
+
+
+def shard_record_count(path: str, file_format: str) -> int | None:
+    """The number of records one shard file holds (TFRecord: by its headers; array_record: its footer), or None
+    for an array_record file whose footer cannot be read (a damaged shard: its records fail one by one, as counted
+    skips, when they are read)."""
+    if file_format == "tfrecord":
+        return len(scan_tfrecord(path))
+    if os.path.getsize(path) == 0:  # emptied: holds no record (the reader refuses files under 64 KiB)
+        return 0
+    from array_record.python.array_record_module import ArrayRecordReader
+
+    try:
+        reader = ArrayRecordReader(path)
+        count = reader.num_records()
+        reader.close()  # a damaged file raises here
+    except RuntimeError:
+        return None
+    return int(count)
+
+
+def check_shards_exist(dataset_path: Path, dataset: str, split: str, split_info) -> None:
+    """Every shard file that ``dataset_info.json`` names for one split is there."""
+    paths = [str(p) for p in split_info.filepaths]
+    for path in paths:
+        if not os.path.isfile(path):
+            raise DatasetMetadataError(f"{path}: missing: dataset {dataset!r} split {split!r} has {len(paths)} "
+                                       f"shard(s) by {Path(dataset_path) / 'dataset_info.json'}'s shardLengths")
+
+
+def check_shard_counts(dataset_path: Path, dataset: str, split: str, split_info, file_format: str,
+                       counts: Sequence[int | None] | None = None) -> None:
+    """Every shard of one split holds as many records as ``dataset_info.json``'s ``shardLengths`` say: a shard
+    emptied or grown (or a wrong length) would otherwise be read as fewer or more episodes, and the statistics
+    would differ with no word. ``counts`` are the shards' record counts where already known (a TFRecord index)."""
+    info_file = Path(dataset_path) / "dataset_info.json"
+    paths = [str(p) for p in split_info.filepaths]
+    lengths = [int(n) for n in split_info.shard_lengths]
+    for k, (path, expected) in enumerate(zip(paths, lengths)):
+        found = counts[k] if counts is not None else shard_record_count(path, file_format)
+        if found is not None and found != expected:
+            raise DatasetMetadataError(f"{path}: dataset {dataset!r} split {split!r}: the shard holds {found} "
+                                       f"records, {info_file} says {expected} (shardLengths[{k}]); the shard or "
+                                       "the metadata is damaged")
 
 
 def check_shards_inside(dataset_path: Path, files) -> None:
@@ -231,15 +310,22 @@ class EpisodeSource(Sequence):
             check_shards_inside(self.path, [file for file, _, _ in files])
         self._features = builder.info.features
         self._decoders = _image_skip_decoders(self._features)
-        if self.file_format == "array_record":
-            self._parts = [builder.as_data_source(s, decoders=self._decoders) for s in splits]
-        elif self.file_format == "tfrecord":
+        if self.file_format not in ("array_record", "tfrecord"):
+            raise ValueError(f"{self.path}: file format {self.file_format!r} is not supported "
+                             "(array_record or tfrecord)")
+        for s in splits:
+            check_shards_exist(self.path, self.name, s, builder.info.splits[s])
+        if self.file_format == "tfrecord":
             self._parts = tfrecord_parts or [
                 TFRecordShards(builder.info.splits[s].filepaths, verify_crc=self.verify_crc, dataset=self.name)
                 for s in splits]
-        else:
-            raise ValueError(f"{self.path}: file format {self.file_format!r} is not supported "
-                             "(array_record or tfrecord)")
+        if not getattr(self, "_counts_checked", False):  # once, not again in each worker process
+            for s, part in zip(splits, self._parts if self.file_format == "tfrecord" else [None] * len(splits)):
+                counts = part.file_counts() if part is not None else None  # TFRecord: from the index just scanned
+                check_shard_counts(self.path, self.name, s, builder.info.splits[s], self.file_format, counts)
+            self._counts_checked = True
+        if self.file_format == "array_record":
+            self._parts = [builder.as_data_source(s, decoders=self._decoders) for s in splits]
         self._offsets = [0]
         for part in self._parts:
             self._offsets.append(self._offsets[-1] + len(part))
@@ -290,7 +376,7 @@ class EpisodeSource(Sequence):
         # The tfds objects are rebuilt on unpickling; a TFRecord offset index travels along instead of a re-scan.
         tfrecord_parts = self._parts if self.file_format == "tfrecord" else None
         return {"path": self.path, "split": self.split, "verify_crc": self.verify_crc,
-                "tfrecord_parts": tfrecord_parts}
+                "tfrecord_parts": tfrecord_parts, "_counts_checked": getattr(self, "_counts_checked", False)}
 
     def __setstate__(self, state):
         tfrecord_parts = state.pop("tfrecord_parts")
