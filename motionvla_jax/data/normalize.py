@@ -17,6 +17,13 @@ def _arrays(stats: Mapping) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndar
     if not lo.shape == hi.shape == constant.shape == mask.shape:
         raise ValueError(f"action statistics have mismatched shapes q01 {lo.shape}, q99 {hi.shape}, "
                          f"min/max {constant.shape}, mask {mask.shape}")
+    # Files are checked when read (stats.load_dataset_statistics); this backstop keeps statistics from any other
+    # source (a checkpoint's assets, a caller's dict) from turning actions into NaN or mirrored values silently.
+    bad = np.flatnonzero(~(np.isfinite(lo) & np.isfinite(hi)) | (lo > hi))
+    if bad.size:
+        d = int(bad[0])
+        raise ValueError(f"action statistics are damaged in dimension {d}: q01 {lo[d]:.6g}, q99 {hi[d]:.6g} (need "
+                         "finite bounds with q01 <= q99)")
     return lo, hi, constant, mask
 
 

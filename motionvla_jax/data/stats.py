@@ -175,23 +175,51 @@ def _read_cache(path: Path, stream) -> dict | None:
 
 
 def _check_entry(entry, path: Path, name: str) -> None:
-    """One dataset's statistics: ``action`` with q01/q99/min/max/mask of equal length, numbers all finite."""
+    """One dataset's statistics, everything the pipeline and the policy normalize with: ``action`` with
+    q01/q99/min/max/mask, one value per action dimension, and (where present) ``state`` with q01/q99/min/max of
+    equal length; numbers finite, ``q01 <= q99`` and ``min <= max`` in every dimension, ``std >= 0``. A problem is
+    one ``ValueError`` naming the file, the dataset and the field (``action.q01``)."""
     if not isinstance(entry, dict) or not isinstance(entry.get("action"), dict):
         raise ValueError(f"{path}: dataset {name!r}: expected an object with 'action' statistics")
-    lengths = set()
-    for key in ("q01", "q99", "min", "max", "mask"):
-        if key not in entry["action"]:
-            raise ValueError(f"{path}: dataset {name!r} action statistics lack {key!r}")
-        value = entry["action"][key]
+    _check_part(entry["action"], "action", path, name, width=len(ACTION_NORMALIZATION_MASK))
+    if "state" in entry:
+        if not isinstance(entry["state"], dict):
+            raise ValueError(f"{path}: dataset {name!r} field 'state' must be an object with q01/q99/min/max, got "
+                             f"{json.dumps(entry['state'])[:80]}")
+        _check_part(entry["state"], "state", path, name, width=None)
+
+
+def _check_part(part: dict, label: str, path: Path, name: str, *, width: int | None) -> None:
+    """The checks of ``_check_entry`` on one of its entries (``action`` with its mask, or ``state``)."""
+    where = f"{path}: dataset {name!r} field"
+    required = ("q01", "q99", "min", "max", "mask") if label == "action" else ("q01", "q99", "min", "max")
+    arrays = {}
+    for key in required + tuple(k for k in ("mean", "std") if k in part):
+        if key not in part:
+            raise ValueError(f"{path}: dataset {name!r} {label} statistics lack {key!r}")
+        value = part[key]
         if not isinstance(value, list) or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
                                                   or (key == "mask" and isinstance(v, bool)) for v in value):
-            raise ValueError(f"{path}: dataset {name!r} field 'action.{key}' must be a list of numbers, got "
-                             f"{json.dumps(value)[:80]}")
+            raise ValueError(f"{where} '{label}.{key}' must be a list of numbers, got {json.dumps(value)[:80]}")
         if key != "mask" and not np.all(np.abs(np.asarray(value, np.float64)) <= MAX_ABS_VALUE):
-            raise ValueError(f"{path}: dataset {name!r} field 'action.{key}' holds a non-finite or too large value")
-        lengths.add(len(value))
-    if len(lengths) != 1:
-        raise ValueError(f"{path}: dataset {name!r} action statistics have different lengths for q01/q99/min/max/mask")
+            raise ValueError(f"{where} '{label}.{key}' holds a non-finite or too large value")
+        arrays[key] = np.asarray(value, np.float64)
+    lengths = {key: len(value) for key, value in arrays.items()}
+    if len(set(lengths.values())) != 1:
+        raise ValueError(f"{where} '{label}': q01/q99/min/max{'/mask' if label == 'action' else ''} must have one "
+                         f"value per dimension each, got lengths {lengths}")
+    if width is not None and lengths["q01"] != width:
+        raise ValueError(f"{where} '{label}': {lengths['q01']} dimensions, the actions have {width} "
+                         f"({', '.join(ACTION_DIMENSIONS)})")
+    for low, high in (("q01", "q99"), ("min", "max")):
+        wrong = np.flatnonzero(arrays[low] > arrays[high])
+        if wrong.size:
+            d = int(wrong[0])
+            raise ValueError(f"{where} '{label}.{low}': dimension {d}: {low} {arrays[low][d]:.6g} > {high} "
+                             f"{arrays[high][d]:.6g} (the bounds are swapped or damaged)")
+    if "std" in arrays and np.any(arrays["std"] < 0):
+        d = int(np.flatnonzero(arrays["std"] < 0)[0])
+        raise ValueError(f"{where} '{label}.std': dimension {d}: negative standard deviation {arrays['std'][d]:.6g}")
 
 
 def save_dataset_statistics(statistics: dict[str, dict], path: str | os.PathLike) -> Path:
