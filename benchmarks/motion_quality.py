@@ -126,6 +126,27 @@ def physical_ablations(config: AdaptiveConfig) -> dict[str, AdaptiveConfig]:
     }
 
 
+SIGNAL_NAMES = {"actions": "actions", "states": "path (orientation from the path)",
+                "states-no-euler": "path (no orientation given, rotation from actions)"}
+
+
+def table(pooled: dict, signals, method: str = "adaptive") -> str:
+    """The issue's layout: one row per source group and signal; adaptive labeler with each signal's defaults."""
+    import bench  # noqa: E402  (benchmarks/motion_physical/bench.py, on the path once physical() ran)
+
+    lines = ["| source, signal | exact | translation words right | tilt right | rotate right | non-stop steps exact "
+             "| segments / true |", "|---|---|---|---|---|---|---|"]
+    for group, names in bench.GROUPS:
+        for sig in signals:
+            accs = [a for n in names for a in pooled.get((sig, method, n), [])]
+            if not accs:
+                continue
+            r = bench.rates(bench.pool(accs))
+            lines.append(f"| {group}, {SIGNAL_NAMES.get(sig, sig)} | {r['exact']:.1%} | {r['move']:.1%} | "
+                         f"{r['tilt']:.1%} | {r['rotate']:.1%} | {r['nonstop']:.1%} | {r['overseg']:.2f} |")
+    return "\n".join(lines)
+
+
 def physical(args) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parent / "motion_physical"))
     import bench  # noqa: E402  (benchmarks/motion_physical/bench.py)
@@ -136,8 +157,7 @@ def physical(args) -> int:
     sources = bench.load(args.split, Path(args.data))
     signals = args.signals.split(",")
     # Each signal has its defaults (motion.default_config): the state preset has physical speed floors.
-    configs = {(sig, name): default_config(sig, euler=src.eef_euler is not None)
-               for sig in signals for name, src in sources.items()}
+    configs = {(sig, name): bench.default_for(sig, src) for sig in signals for name, src in sources.items()}
     variants = {key: physical_ablations(cfg) for key, cfg in configs.items()} if args.ablations else {}
     names = tuple(next(iter(variants.values()))) if variants else ()
     cols = ("exact", "move", "tilt", "rotate", "gripper", "tol", "nonstop", "overseg")
@@ -155,10 +175,13 @@ def physical(args) -> int:
                 print(f"{sig:<8} {name:<11} {method:<9} " + " ".join(
                     f"{r[c]:>7.3f}" if c == "overseg" else f"{r[c]:>7.1%}" for c in cols) + extra)
                 pooled.setdefault((sig, method, name in bench.TELEOP), []).append(acc)
+                pooled.setdefault((sig, method, name), []).append(acc)
             for vname, cfg in variants.get((sig, name), {}).items():
                 acc = bench.scores(bench.label_adaptive(src, sig, cfg), src.truth, src.fps)
                 pooled.setdefault((sig, vname, name in bench.TELEOP), []).append(acc)
         print(f"  [{sig} done, {time.perf_counter() - start:.0f}s]", file=sys.stderr, flush=True)
+    print()
+    print(table(pooled, signals))
     print()
     for sig in signals:
         for label_, keep in (("teleop", (True,)), ("all", (True, False))):
@@ -195,7 +218,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--synthetic", action="store_true", help="the kinematic synthetic generator instead")
     parser.add_argument("--split", default="test", help="physical split: test (held back, default) or tune")
-    parser.add_argument("--signals", default="actions,states", help="physical: input signals to score")
+    parser.add_argument("--signals", default="actions,states,states-no-euler",
+                        help="physical: input signals to score (actions, states, states-no-euler)")
     parser.add_argument("--data", default=str(Path(__file__).resolve().parent / "motion_physical" /
                                               "trajectories.npz"), help="physical benchmark file")
     parser.add_argument("--seed", type=int, default=1, help="synthetic data seed (defaults were chosen on seed 0)")

@@ -19,7 +19,8 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from motionvla_jax.motion import STATE_CONFIG, AdaptiveConfig, FixedConfig, action_stats, label_batch  # noqa: E402
+from motionvla_jax.motion import (STATE_CONFIG, AdaptiveConfig, FixedConfig, action_stats,  # noqa: E402
+                                  default_config, label_batch)
 from motionvla_jax.motion.reference import adaptive_reference, fixed_reference  # noqa: E402
 from motionvla_jax.motion.synthetic import Condition, make_dataset, pad_episodes  # noqa: E402
 
@@ -57,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     add = best_time(lambda: [np.add(a, b, out=a) for _ in range(100)], args.repeats) / 100
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; one float32 add over a cache-resident "
           f"[6, 8192] takes {add * 1e6:.1f} us ({add / a.size * 1e9:.2f} ns per value)")
-    adaptive, fixed = AdaptiveConfig(), FixedConfig()
+    adaptive, fixed, no_euler = AdaptiveConfig(), FixedConfig(), default_config("states", euler=False)
     rows = [
         ("adaptive", lambda: label_batch(actions, lengths, args.fps, q01, q99, config=adaptive),
          lambda: [adaptive_reference(e, args.fps, q01, q99, adaptive) for e in ref_eps]),
@@ -65,6 +66,10 @@ def main(argv: list[str] | None = None) -> int:
         # metres, but every mechanism runs, which is what the timing is about.
         ("states", lambda: label_batch(actions, lengths, args.fps, q01, q99, config=STATE_CONFIG),
          lambda: [adaptive_reference(e, args.fps, q01, q99, STATE_CONFIG) for e in ref_eps]),
+        # A path without orientation: the position by the state preset, tilt and rotate by the action defaults
+        # (`rotation_config`), so two labelling passes.
+        ("no-euler", lambda: label_batch(actions, lengths, args.fps, q01, q99, config=no_euler),
+         lambda: [adaptive_reference(e, args.fps, q01, q99, no_euler) for e in ref_eps]),
         ("fixed", lambda: label_batch(actions, lengths, args.fps, method="fixed", config=fixed),
          lambda: [fixed_reference(e, fixed) for e in ref_eps]),
     ]

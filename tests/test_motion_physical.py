@@ -202,3 +202,40 @@ def test_physical_benchmark_annotator_and_scores_smoke():
     shifted = np.roll(truth, 1, axis=0)
     loose = bench.rates(bench.scores([shifted], [truth], FPS))
     assert loose["exact"] < 1.0 and loose["tol"] == 1.0
+
+
+def test_min_segment_s_keeps_one_stroke_through_a_pause_a_reversal_and_a_wobble():
+    """A segment is one intention: a brief pause, a short reversal and a short extra word inside a stroke continue
+    the stroke; a short motion between two rests and a rest at the episode's start stay as they are."""
+    steps = 100
+    actions = np.zeros((steps, 7))
+    actions[:, 6] = 1.0
+    actions[10:30, 0] = 0.8  # forward ...
+    actions[30:33, 0] = 0.0  # ... a 0.15 s pause ...
+    actions[33:50, 0] = 0.8  # ... forward again ...
+    actions[50:53, 0] = -0.8  # ... a 0.15 s reversal ...
+    actions[53:60, 0] = 0.8
+    actions[60:63, 1] = 0.8  # ... a 0.15 s sideways wobble ...
+    actions[63:70, 0] = 0.8
+    actions[85:89, 2] = 0.8  # a short move up between two rests
+    bare = AdaptiveConfig(**dict(BARE, gap_s=0.0), mid_s=0.1, slow_s=0.1, move_threshold=0.05)
+    plain = codes_to_texts(label(actions, FPS, Q01, Q99, config=bare))
+    joined = codes_to_texts(label(actions, FPS, Q01, Q99, config=replace(bare, min_segment_s=0.3)))
+    assert {"stop", "move backward", "move left"} <= set(plain[10:70])
+    assert joined[:10] == ["stop"] * 10 and joined[10:70] == ["move forward"] * 60
+    assert joined[85:89] == plain[85:89] == ["move up"] * 4 and joined[70:85] == ["stop"] * 15
+
+
+def test_rotation_config_gives_the_tilt_and_rotate_words():
+    rng = np.random.default_rng(3)
+    actions = rng.normal(0.0, 0.3, size=(80, 7)) * (rng.random((80, 1)) < 0.6)
+    actions[:, 6] = 1.0
+    q01, q99 = action_stats(actions)
+    own = label(actions, FPS, q01, q99, config=STATE_CONFIG)
+    other = label(actions, FPS, q01, q99, config=AdaptiveConfig())
+    both = label(actions, FPS, q01, q99, config=replace(STATE_CONFIG, rotation_config=AdaptiveConfig()))
+    np.testing.assert_array_equal(both[:, [0, 1, 2, 5]], own[:, [0, 1, 2, 5]])
+    np.testing.assert_array_equal(both[:, 3:5], other[:, 3:5])
+    assert not np.array_equal(own[:, 3:5], other[:, 3:5])  # the two configs do label rotation differently here
+    with pytest.raises(ValueError, match="rotation_config must be None or an AdaptiveConfig"):
+        AdaptiveConfig(rotation_config=replace(STATE_CONFIG, rotation_config=AdaptiveConfig()))

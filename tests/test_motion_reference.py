@@ -48,7 +48,9 @@ def adaptive_configs(draw):
         direction=draw(st.sampled_from(["forward", "backward"])),
         normalization=draw(st.sampled_from(["group", "scale", "affine"])), clip=draw(st.sampled_from([0.5, 1.0])),
         drift_s=draw(st.sampled_from([0.0, m, m + 0.3, m + 1.0])), drift_share=draw(st.sampled_from([0.1, 0.35, 1.0])),
-        drift_straight=draw(st.sampled_from([0.0, 0.5, 0.9])), drift_steady=draw(st.sampled_from([0.0, 0.25, 0.6])))
+        drift_straight=draw(st.sampled_from([0.0, 0.5, 0.9])), drift_steady=draw(st.sampled_from([0.0, 0.25, 0.6])),
+        min_segment_s=draw(st.sampled_from([0.0, 0.2, 0.35, 0.8])), stroke_words=draw(st.booleans()),
+        rotation_config=draw(st.sampled_from([None, AdaptiveConfig(), AdaptiveConfig(gap_s=0.0, min_segment_s=0.3)])))
 
 
 FPS = st.sampled_from([3.0, 5.0, 10.0, 15.0, 30.0])

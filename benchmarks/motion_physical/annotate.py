@@ -28,6 +28,10 @@ R7 tilt: roll when roll counts, else pitch; when both count with opposite signs 
 R8 gripper: around each step c where the command first takes its new value: c-2 .. c+3 at 20 Hz, c-1 .. c+1 at
    10 Hz (0.1 s before, 0.15 s after, in general); it combines with any motion. A constant command gives no word.
 R9 ends: the last step copies the pose words of the step before it.
+R10 one intention (a segment is a stretch with one intention; human teleop): inside a motion, a stretch shorter than
+   0.5 s that reverses the main axis of the stretch before it by less than 40% of that stretch's net motion (the
+   return of an overshoot, a correction's wobble) belongs to that stretch and carries its words; a rest shorter than
+   0.4 s between two stretches with the same move words (a hesitation inside a stroke) carries those words too.
 """
 
 from __future__ import annotations
@@ -139,13 +143,19 @@ def _annotate_pose(pos, quat, fps, codes) -> None:
             big = np.abs(v).max()
             dirs.append(tuple(int(np.sign(v[i])) if big > 0 and abs(v[i]) >= big / 3 else 0 for i in range(3)))
         segs = _merge_short([(dirs[i], i) for i in range(len(dirs))], _steps(0.3, fps))
+        prev = None  # (net motion, words) of the stretch before, for R10
         for (a, b) in segs:
             net_d = d[s + a:s + b].sum(0)
+            if prev is not None and _reverses(net_d, prev[0], (b - a) / fps):
+                codes[s + a:s + b, :3] = prev[1]  # R10: the return of an overshoot stays in the stroke
+                continue
             big = np.abs(net_d).max()
             for i in range(3):  # R5
                 r = abs(net_d[i]) / big if big > 0 else 0.0
                 if r >= 0.4 or (r >= 0.3 and abs(net_d[i]) >= 0.02):
                     codes[s + a:s + b, i] = int(np.sign(net_d[i]))
+            prev = (net_d, codes[s + a, :3].copy())
+    _bridge_hesitations(codes, _steps(0.4, fps))
 
     if quat is None:
         return
@@ -174,6 +184,24 @@ def _annotate_pose(pos, quat, fps, codes) -> None:
             tilt[s:e] = 0
     codes[:n - 1, 3] = tilt
     codes[:n - 1, 4] = yaw
+
+
+def _reverses(net: np.ndarray, before: np.ndarray, seconds: float) -> bool:
+    """R10: a stretch (net motion `net`, lasting `seconds`) that briefly reverses the main axis of the stretch before
+    it by less than 40% of that stretch's net motion on it."""
+    i = int(np.argmax(np.abs(before)))
+    return seconds < 0.5 and before[i] * net[i] < 0 and abs(net[i]) < 0.4 * abs(before[i]) \
+        and np.linalg.norm(net) < 0.5 * np.linalg.norm(before)
+
+
+def _bridge_hesitations(codes: np.ndarray, max_len: int) -> None:
+    """R10: a rest (no move word) shorter than max_len steps between two stretches with the same move words takes
+    those words."""
+    words = codes[:, :3]
+    moving = np.any(words != 0, axis=1)
+    for s, e in _runs(~moving):
+        if 0 < s and e < len(words) and e - s < max_len and np.array_equal(words[s - 1], words[e]):
+            words[s:e] = words[s - 1]
 
 
 def _merge_short(labels: list[tuple], min_len: int) -> list[tuple[int, int]]:

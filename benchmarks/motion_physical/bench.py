@@ -15,12 +15,20 @@ from pathlib import Path
 
 import numpy as np
 
-from motionvla_jax.motion import AdaptiveConfig, FixedConfig, action_stats, label_batch, state_signal
+from motionvla_jax.motion import (AdaptiveConfig, FixedConfig, action_stats, default_config, label_batch,
+                                  state_signal)
 from motionvla_jax.motion.segments import segment_bounds
 
 HERE = Path(__file__).resolve().parent
 DATA = HERE / "trajectories.npz"
-TELEOP = ("phone", "spacemouse", "keyboard", "contact")
+MODEL_TELEOP = ("phone", "spacemouse", "keyboard", "contact")  # the operator models
+HUMAN = ("human", "bimanual")  # human-like teleop (operators.HumanOperator, BimanualOperator)
+TELEOP = MODEL_TELEOP + HUMAN
+# The labeler's inputs: the commands, the realized path with its orientation, and the path without it (rotation
+# then from the commands, as for a dataset that records positions only).
+SIGNALS = ("actions", "states", "states-no-euler")
+# Rows of the issue's table: (name, sources pooled)
+GROUPS = (("human-like teleop", HUMAN), ("model teleop", MODEL_TELEOP), ("scripted experts", ("metaworld",)))
 FIXED_GRID = np.logspace(-2.5, 1, 36)  # θ relative to threshold_unit()
 BASELINE_GRIPPER = 0.5
 
@@ -37,7 +45,7 @@ class Source:
     def signal(self, kind: str) -> list[np.ndarray]:
         if kind == "actions":
             return [a.astype(np.float32) for a in self.actions]
-        eulers = self.eef_euler or [None] * len(self.actions)
+        eulers = self.eef_euler if self.eef_euler is not None and kind == "states" else [None] * len(self.actions)
         return [state_signal(p, a, e) for p, a, e in zip(self.eef_pos, self.actions, eulers)]
 
 
@@ -120,6 +128,13 @@ def pool(accs) -> dict:
         for k, v in a.items():
             out[k] = out.get(k, 0) + v
     return out
+
+
+def default_for(signal: str, src: Source) -> AdaptiveConfig:
+    """The labeler's defaults for a signal of this source (`motion.default_config`)."""
+    if signal == "actions":
+        return default_config("actions")
+    return default_config("states", euler=signal == "states" and src.eef_euler is not None)
 
 
 def label_adaptive(src: Source, signal: str, config: AdaptiveConfig) -> list[np.ndarray]:

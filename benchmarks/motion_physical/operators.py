@@ -11,7 +11,13 @@ Sources (all at 20 Hz):
 * phone: continuous 6-DoF hand motion with tremor on every channel (rotation noise included), smooth ramps;
 * spacemouse: continuous with a deadband, cross-talk of translation into rotation, slow drifts;
 * keyboard: command pulse trains (+-1 for 1-2 steps with gaps of 1-4 steps), single-key rotation taps;
-* contact: phone-like, plus pushing down on the table and into the controller's position limits (end stops).
+* contact: phone-like, plus pushing down on the table and into the controller's position limits (end stops);
+* human: what the four models above leave out of real human teleoperation (a VR controller or phone driving an
+  operational-space controller): strokes towards a target with a bell-shaped speed and a curved path, hesitations
+  inside a stroke, overshoot and return, small corrections after a stroke, pauses of varied length (0.1-4 s),
+  slow drift while holding, and small wrist rotations that come with every stroke;
+* bimanual: two arms driven by two such hands whose attention alternates (one arm works while the other holds,
+  drifts and trembles), each arm one episode of the dataset.
 """
 
 from __future__ import annotations
@@ -224,5 +230,145 @@ class ContactOperator(PhoneOperator):
             super().plan(pos)
 
 
+def _bell(n: int) -> np.ndarray:
+    """Minimum-jerk speed profile over n steps, normalized to a mean of 1 (a reach's bell-shaped speed)."""
+    s = (np.arange(n) + 0.5) / n
+    v = 30.0 * s ** 2 * (1 - s) ** 2
+    return v / v.mean()
+
+
+class HumanOperator(Operator):
+    """Human teleoperation as it is recorded: goal-directed strokes, hesitations, overshoot, corrections.
+
+    A command of 1 moves the hand at roughly 0.2 m/s under OSC_POSE (the phone model's drifts of 0.07-0.14 make
+    1-3 cm/s), so strokes are planned in metres and seconds and turned into commands with that gain.
+    """
+
+    GAIN = 0.2  # m/s per unit of command (rough)
+    ROT_GAIN = 1.6  # rad/s per unit of rotation command (rough; OSC tracks orientation with a lag)
+
+    def __init__(self, rng, home, busy: float = 1.0):
+        super().__init__(rng, home)
+        self.sigma_pos = rng.uniform(0.015, 0.045)
+        self.sigma_rot = rng.uniform(0.015, 0.04)
+        self.rho = rng.uniform(0.5, 0.8)
+        self.peak = rng.uniform(0.12, 0.3)  # the operator's typical peak speed (m/s)
+        self.wrist = rng.uniform(2.0, 8.0) * DEG  # the rotation that rides along with a stroke (at most)
+        self.busy = busy  # < 1: attention shared with another arm, more holding
+        self.hold = np.zeros(6)  # a slow drift the hand makes while it "holds still"
+
+    def tremor(self) -> np.ndarray:
+        sigma = np.array([self.sigma_pos] * 3 + [self.sigma_rot] * 3)
+        self.noise = self.rho * self.noise + np.sqrt(1 - self.rho ** 2) * sigma * self.rng.standard_normal(6)
+        return self.noise
+
+    def pause(self, seconds: float) -> None:
+        """A still hand is not still: it drifts slowly (under 1.5 cm/s) in one direction while it holds."""
+        n = self.steps(seconds)
+        self.push(np.tile(self.hold, (n, 1)))
+
+    def held_pause(self) -> None:
+        """A pause of varied length: log-normal, 0.1-4 s (a glance, a decision, a look at the scene)."""
+        rng = self.rng
+        self.hold = np.zeros(6)
+        if rng.random() < 0.4:
+            self.hold[:3] = rng.normal(0, 1, 3) * rng.uniform(0.002, 0.012) / self.GAIN / np.sqrt(3)
+        self.pause(float(np.clip(np.exp(rng.normal(np.log(0.6), 0.8)), 0.1, 4.0)))
+        self.hold = np.zeros(6)
+
+    def stroke(self, pos: np.ndarray, dist: float | None = None, axes: int | None = None) -> np.ndarray:
+        """A reach towards a target, as people make one: one to three overlapping sub-movements (each with a
+        bell-shaped speed; the speed dips between them), whose directions wander a little around the target's (the
+        secondary axes drift in and out), an optional hesitation, and the wrist's small rotation along. Returns the
+        net motion planned (m)."""
+        rng = self.rng
+        axes = axes or int(rng.choice([1, 2, 3], p=[0.5, 0.38, 0.12]))
+        d = self.direction(pos, axes)
+        d /= np.linalg.norm(d)
+        dist = dist or float(np.exp(rng.uniform(np.log(0.015), np.log(0.2))))  # fine adjustments to long reaches
+        peak = self.peak * rng.uniform(0.5, 1.3) * min(1.0, 0.4 + dist / 0.1)  # short moves are slower
+        parts = int(rng.choice([1, 2, 3], p=[0.35, 0.4, 0.25]))
+        shares = rng.dirichlet(np.full(parts, 2.0))
+        shares = np.sort(shares)[::-1]  # the primary sub-movement first, the corrections after it
+        pieces, starts, t0 = [], [], 0
+        for share in shares:
+            sub = d + rng.normal(0, 0.22, 3) * (d == 0)  # the secondary axes wander
+            sub /= np.linalg.norm(sub)
+            length = share * dist
+            n = max(3, self.steps(length / (peak * rng.uniform(0.7, 1.1) / 1.875)))
+            pieces.append(_bell(n)[:, None] * sub[None, :] * length * self.fps / n)
+            starts.append(t0)
+            t0 += max(1, int(n * rng.uniform(0.55, 1.05)))  # overlap, or a short dip to rest
+        n = max(s + len(p) for s, p in zip(starts, pieces))
+        vel = np.zeros((n, 3))
+        for s0, p in zip(starts, pieces):
+            vel[s0:s0 + len(p)] += p
+        if n >= 8 and rng.random() < 0.3:  # a hesitation: the hand slows almost to rest for 0.1-0.3 s
+            c, w = int(rng.integers(n // 4, 3 * n // 4)), self.steps(rng.uniform(0.1, 0.3))
+            vel *= (1.0 - 0.9 * np.exp(-0.5 * ((np.arange(n) - c) / (w / 2.0)) ** 2))[:, None]
+        rows = np.zeros((n, 6))
+        rows[:, :3] = vel / self.GAIN
+        axis = int(rng.integers(3))  # the wrist turns a little with the arm: a few degrees per stroke
+        turn = rng.choice([-1.0, 1.0]) * rng.uniform(0.3, 1.0) * self.wrist
+        rows[:, 3 + axis] = _bell(n) * turn * self.fps / n / self.ROT_GAIN
+        self.push(np.clip(rows, -1, 1))
+        return vel.sum(0) / self.fps
+
+    def rotation(self, pos: np.ndarray, with_move: bool) -> None:
+        """A deliberate turn of 12-40 degrees at a bell-shaped rate, alone or during a stroke."""
+        rng = self.rng
+        i = int(rng.integers(3))
+        angle = rng.uniform(12, 40) * DEG
+        n = self.steps(rng.uniform(0.8, 2.0))
+        rows = np.zeros((n, 6))
+        rows[:, 3 + i] = self.rot_sign(i) * _bell(n) * angle * self.fps / n / self.ROT_GAIN
+        if with_move:
+            d = self.direction(pos, 1) * rng.uniform(0.04, 0.12)
+            rows[:, :3] = _bell(n)[:, None] * d[None, :] * self.fps / n / self.GAIN
+        self.push(np.clip(rows, -1, 1))
+
+    def plan(self, pos):
+        rng = self.rng
+        kinds = ["stroke"] * 5 + ["rotate", "moverot", "pause", "pause", "drift", "grip"]
+        kind = rng.choice(kinds + ["pause"] * int(round(4 * (1 - self.busy))))
+        if kind == "stroke":
+            net = self.stroke(pos)
+            if rng.random() < 0.35:  # overshoot and return: a short reversal of 15-35% of the stroke
+                if rng.random() < 0.5:
+                    self.pause(rng.uniform(0.0, 0.15))
+                back = -net * rng.uniform(0.15, 0.35)
+                n = self.steps(rng.uniform(0.25, 0.5))
+                self.push(np.concatenate([_bell(n)[:, None] * back[None, :] * self.fps / n / self.GAIN,
+                                          np.zeros((n, 3))], axis=1))
+            elif rng.random() < 0.35:  # corrections: one or two small moves after a brief stop
+                for _ in range(int(rng.integers(1, 3))):
+                    self.pause(rng.uniform(0.1, 0.5))
+                    self.stroke(pos, dist=rng.uniform(0.01, 0.035), axes=1)
+        elif kind in ("rotate", "moverot"):
+            self.rotation(pos, kind == "moverot")
+        elif kind == "pause":
+            self.held_pause()
+        elif kind == "drift":  # a slow deliberate creep, 1.5-4 cm/s for 1-3 s
+            vec = np.zeros(6)
+            vec[:3] = self.direction(pos, 1) * rng.uniform(0.015, 0.04) / self.GAIN
+            self.smooth_move(vec, rng.uniform(1.0, 3.0), 0.3)
+        else:
+            self.toggle_grip()
+
+
+class BimanualOperator:
+    """Two arms, two hands, one person's attention: each arm's hand is a `HumanOperator` that holds more often
+    (attention goes to the other arm), so one arm mostly works while the other holds, drifts and trembles.
+    `act` takes both hands' positions and returns the two arms' commands side by side ([14])."""
+
+    fps = 20.0
+
+    def __init__(self, rng: np.random.Generator, homes: list[np.ndarray]):
+        self.arms = [HumanOperator(rng, home, busy=0.45) for home in homes]
+
+    def act(self, positions: list[np.ndarray]) -> np.ndarray:
+        return np.concatenate([arm.act(p) for arm, p in zip(self.arms, positions)])
+
+
 OPERATORS = {"phone": PhoneOperator, "spacemouse": SpaceMouseOperator, "keyboard": KeyboardOperator,
-             "contact": ContactOperator}
+             "contact": ContactOperator, "human": HumanOperator}

@@ -77,6 +77,7 @@ class AdaptivePlan:
     steady2: np.float32 = F32(0.0)  # (drift_steady * w_mid / w_drift)^2: |S_m|^2 >= steady2 * |S_d|^2
     straight_net: np.float32 = F32(0.0)  # L1(S_d) * straight_net >= path * straight_path (path: sum of L1(S_m))
     straight_path: np.float32 = F32(0.0)
+    min_run: int = 0  # pose-word runs shorter than this join a neighbouring segment (0 or 1 = off)
 
     def span(self, w: int) -> np.float32:
         """W = w / fps: a window's length in seconds."""
@@ -85,7 +86,8 @@ class AdaptivePlan:
     @property
     def pad(self) -> int:
         """Zero rows between episodes in a chunk: no window reaches from one episode into the next."""
-        return max(self.w_slow, self.tau, 2 * self.half + 1, self.gap + 1, self.delay + 1, self.w_drift)
+        return max(self.w_slow, self.tau, 2 * self.half + 1, self.gap + 1, self.delay + 1, self.w_drift,
+                   self.min_run)
 
 
 def adaptive_plan(config: AdaptiveConfig, fps: float, q01: np.ndarray, q99: np.ndarray) -> AdaptivePlan:
@@ -113,7 +115,7 @@ def adaptive_plan(config: AdaptiveConfig, fps: float, q01: np.ndarray, q99: np.n
         fps=fps, w_fast=w_fast, w_mid=w_mid, w_slow=w_slow, tau=window_steps(config.tau_s, fps),
         w_grip=window_steps(config.gripper_s, fps), w_grip_behind=half_width_steps(config.gripper_behind_s, fps),
         half=half_width_steps(config.smooth_s, fps), gap=half_width_steps(config.gap_s, fps),
-        delay=half_width_steps(config.delay_s, fps),
+        delay=half_width_steps(config.delay_s, fps), min_run=half_width_steps(config.min_segment_s, fps),
         slope=slope, offset=offset, gate2_fast=(gate_fast ** 2).astype(F32), gate2_mid=(gate_mid ** 2).astype(F32),
         gate2_slow=(gate_slow ** 2).astype(F32), floor2=((gate_slow / (2.0 * w_slow / fps)) ** 2).astype(F32),
         base=np.asarray(config.axis_thresholds, F32),
@@ -143,6 +145,8 @@ def adaptive_codes(actions: np.ndarray, lengths: np.ndarray, fps: float, q01: np
         for b0 in range(0, batch, per_chunk):  # a loop over chunks of episodes, not over steps
             b1 = min(batch, b0 + per_chunk)
             _label_chunk(actions[b0:b1], lengths[b0:b1], plan, config, codes[b0:b1], scratch)
+    if config.rotation_config is not None:  # tilt and rotate from the rotation config's own labelling
+        codes[..., 3:5] = adaptive_codes(actions, lengths, fps, q01, q99, config.rotation_config)[..., 3:5]
     return codes
 
 
@@ -285,6 +289,12 @@ def _label_chunk(x: np.ndarray, lengths: np.ndarray, plan: AdaptivePlan, config:
     words *= valid  # steps past the end carry no word and no vote
     if plan.half:
         _majority(words, plan.half, remaining, body)
+    if plan.min_run > 1:  # padding (stop, at least min_run long) keeps runs from reaching across episodes
+        words *= valid  # (the vote may have written into the padding)
+        absorb_short_runs(words, plan.min_run)
+    if config.stroke_words:
+        words *= valid
+        name_strokes(words, u, plan.share2)
     if plan.delay:  # with zero words on the padding before each episode, the first `delay` steps become stop
         words *= valid  # (the vote may have written into the padding)
         words[...] = shift_steps(words, plan.delay, 0)
@@ -356,6 +366,58 @@ def _drift_fired(sums: SlidingWindows, mid2: np.ndarray, remaining: np.ndarray, 
     net *= plan.straight_net
     fired &= net >= path * plan.straight_path  # straight
     return fired
+
+
+def absorb_short_runs(words: np.ndarray, min_run: int) -> None:
+    """In place: runs of identical columns of words [5, N] shorter than min_run take the words of the nearest run of
+    at least min_run before them if that one moves (has a word), else of the nearest such run after them if that
+    one moves; otherwise they stay. Runs and their neighbours are those of the input (one pass, no cascade)."""
+    total = words.shape[1]
+    starts = np.flatnonzero(np.any(words[:, 1:] != words[:, :-1], axis=0))
+    starts += 1
+    starts = np.concatenate([[0], starts])
+    runs = len(starts)
+    sizes = np.diff(np.append(starts, total))
+    long = sizes >= min_run
+    if long.all():
+        return
+    index = np.arange(runs)
+    moving = np.any(words[:, starts] != 0, axis=0) & long
+    before = np.maximum.accumulate(np.where(long, index, -1))  # the nearest long run at or before each run
+    after = np.minimum.accumulate(np.where(long, index, runs)[::-1])[::-1]  # at or after
+    source = index.copy()
+    use = ~long & (after < runs) & moving[np.minimum(after, runs - 1)]
+    source[use] = after[use]
+    use = ~long & (before >= 0) & moving[np.maximum(before, 0)]  # the run before wins
+    source[use] = before[use]
+    if np.array_equal(source, index):
+        return
+    words[...] = words[:, np.repeat(starts[source], sizes)]
+
+
+def name_strokes(words: np.ndarray, u: np.ndarray, share2: np.float32) -> None:
+    """In place: the move words (rows 0-2 of words [5, N]) of each stroke become those of its net motion, the sum of
+    u [6, N] over its steps: axis i where u_i^2 >= share2 * |u_xyz|^2, with its sign. A stroke is a maximal run of
+    steps with a move word whose words share an axis and sign with the step before and oppose none of its axes."""
+    move = words[:3]
+    total = move.shape[1]
+    product = move[:, 1:] * move[:, :-1]  # int8: -1 opposed, +1 shared, 0 otherwise
+    joined = np.any(product > 0, axis=0)
+    joined &= ~np.any(product < 0, axis=0)  # step t + 1 continues the stroke of step t
+    moving = np.any(move != 0, axis=0)
+    first = moving.copy()
+    first[1:] &= ~joined  # a moving step that does not continue the one before starts a stroke
+    starts = np.flatnonzero(first)
+    if not len(starts):
+        return
+    stroke = np.cumsum(first) - 1  # the stroke of each step (meaningful where moving)
+    sizes = np.bincount(stroke[moving], minlength=len(starts))
+    order = np.flatnonzero(moving)  # moving steps in order: the strokes are contiguous runs of it
+    net = np.add.reduceat(u[:3, order], np.concatenate([[0], np.cumsum(sizes)[:-1]]), axis=1)
+    sq = net * net
+    norm2 = (sq[0] + sq[1]) + sq[2]
+    named = (sq >= share2 * norm2) * np.sign(net)
+    move[:, order] = np.repeat(named.astype(np.int8), sizes, axis=1)
 
 
 def _majority(words: np.ndarray, half: int, remaining: np.ndarray, body) -> None:

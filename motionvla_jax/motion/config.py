@@ -73,6 +73,20 @@ class AdaptiveConfig:
       path length of its mid windows, and (3) it is steady: no mid window inside it moves less than
       drift_steady times the window's mean over a mid window. Its words come from its own displacement, and
       only where no fast, mid or slow window gives the step a displacement. drift_s >= mid_s.
+    min_segment_s: a segment is one intention (an extension): after the majority vote, a run of identical pose words
+      (x, y, z, tilt, rotate) shorter than round(min_segment_s * fps) steps does not start a segment of its own. It
+      takes the words of the nearest long enough run before it when that run moves (a brief pause, a short reversal
+      or a wobble inside a stroke continues the stroke), else of the nearest long run after it when that one moves
+      (the first steps of a motion), else it stays as it is (a short motion between two rests). A rest at either
+      end of the episode counts as long (it continues the rest before or after the episode). 0 = off.
+    stroke_words: the move words of a stroke come from its net motion (an extension; the guide names an axis from
+      its motion "within the segment"): after `min_segment_s`, a stroke is a maximal run of steps with a move word
+      in which each step's move words share a direction with the step before it (an axis with the same sign) and
+      none opposes it (no axis with the opposite sign); its steps all get the words of the sum of the normalized
+      input u over it: axis i where u_i^2 >= axis_share^2 |u_xyz|^2, with its sign. Curving strokes keep one name.
+    rotation_config: where set, the tilt and rotate words come from labelling the same input with this config
+      (every other word from this one): a realized path without orientation carries the commands' rotation, which
+      the action defaults label (`default_config("states", euler=False)`). None = this config labels everything.
     """
 
     fast_s: float = 0.1
@@ -101,6 +115,9 @@ class AdaptiveConfig:
     drift_share: float = 0.4
     drift_straight: float = 0.75
     drift_steady: float = 0.45
+    min_segment_s: float = 0.0
+    stroke_words: bool = False
+    rotation_config: AdaptiveConfig | None = None
 
     def __post_init__(self) -> None:
         name = type(self).__name__
@@ -144,6 +161,11 @@ class AdaptiveConfig:
         for field in ("drift_straight", "drift_steady"):
             value = getattr(self, field)
             _check(math.isfinite(value) and 0 <= value <= 1, name, f"{field} must be in [0, 1], got {value!r}")
+        _check(math.isfinite(self.min_segment_s) and self.min_segment_s >= 0, name,
+               f"min_segment_s must be >= 0 seconds, got {self.min_segment_s!r}")
+        rot = self.rotation_config
+        _check(rot is None or (isinstance(rot, AdaptiveConfig) and rot.rotation_config is None), name,
+               f"rotation_config must be None or an AdaptiveConfig without a rotation_config of its own, got {rot!r}")
 
 
 # The labeler's defaults for a realized end-effector path (state input: metres, and radians from eef_euler), chosen
@@ -159,14 +181,17 @@ STATE_CONFIG = AdaptiveConfig(slow_s=0.45, move_threshold=0.1, angle_threshold=0
 def default_config(signal: str = "actions", *, euler: bool = True) -> AdaptiveConfig:
     """The adaptive labeler's defaults for its input: "actions" (scale-free, AdaptiveConfig()) or "states" (a path
     in metres: `STATE_CONFIG`). Without eef_euler (euler=False) the rotation columns of a state signal are the
-    actions' own, in the dataset's units, so the rotation gate stays relative (AdaptiveConfig()'s)."""
+    actions' own, in the dataset's units: the tilt and rotate words then come from the action defaults
+    (`rotation_config`), so they are the words the action preset gives those commands, and the position is the
+    state preset's."""
     if signal == "actions":
         return AdaptiveConfig()
     if signal != "states":
         raise ValueError(f"signal must be 'actions' or 'states', got {signal!r}")
     if euler:
         return STATE_CONFIG
-    return replace(STATE_CONFIG, angle_threshold=AdaptiveConfig().angle_threshold, angle_floor=None)
+    return replace(STATE_CONFIG, angle_threshold=AdaptiveConfig().angle_threshold, angle_floor=None,
+                   rotation_config=AdaptiveConfig())
 
 
 @dataclass(frozen=True)

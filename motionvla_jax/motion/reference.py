@@ -145,12 +145,49 @@ def adaptive_reference(actions: np.ndarray, fps: float, q01, q99, config: Adapti
             for value in (-1, 0, 1):
                 if 2 * votes.count(value) > len(votes):
                     codes[s, k] = value
+    m = plan.min_run
+    if m > 1:  # a run shorter than m continues the nearest long moving run before it, else the one after it
+        raw = codes[:, :5].copy()
+        runs, s = [], 0  # (start, end) of the runs of identical pose words
+        for t in range(1, steps + 1):
+            if t == steps or any(raw[t] != raw[t - 1]):
+                runs.append((s, t))
+                s = t
+        # a rest at either end of the episode continues the rest before or after it: it counts as long
+        is_long = [e - b >= m or (r in (0, len(runs) - 1) and not any(raw[b] != 0)) for r, (b, e) in enumerate(runs)]
+        for r, (b, e) in enumerate(runs):
+            if is_long[r]:
+                continue
+            before = next((q for q in range(r - 1, -1, -1) if is_long[q]), None)
+            after = next((q for q in range(r + 1, len(runs)) if is_long[q]), None)
+            for q in (before, after):
+                if q is not None and any(raw[runs[q][0]] != 0):
+                    codes[b:e, :5] = raw[runs[q][0]]
+                    break
+    if cfg.stroke_words:  # each stroke's move words from its net motion
+        t = 0
+        while t < steps:
+            if not any(codes[t, :3] != 0):
+                t += 1
+                continue
+            end = t + 1  # the stroke goes on while the next step shares an axis and sign and opposes none
+            while end < steps and any(codes[end, i] * codes[end - 1, i] > 0 for i in range(3)) \
+                    and not any(codes[end, i] * codes[end - 1, i] < 0 for i in range(3)):
+                end += 1
+            net = [f32(sum(float(u[j, i]) for j in range(t, end))) for i in range(3)]
+            sq = [v * v for v in net]
+            norm2 = (sq[0] + sq[1]) + sq[2]
+            for i in range(3):
+                codes[t:end, i] = _sign(float(net[i])) if sq[i] >= plan.share2 * norm2 else 0
+            t = end
     if plan.delay:
         voted = codes[:, :5].copy()
         for s in range(steps):
             codes[s, :5] = voted[s - plan.delay] if s >= plan.delay else 0
     if cfg.continue_last and steps >= 2:
         codes[steps - 1] = codes[steps - 2]
+    if cfg.rotation_config is not None:  # tilt and rotate from the rotation config's own labelling
+        codes[:, 3:5] = adaptive_reference(actions, fps, q01, q99, cfg.rotation_config)[:, 3:5]
     return codes
 
 
