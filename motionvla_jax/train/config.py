@@ -386,6 +386,16 @@ class TrainConfig:
         return accum
 
 
+def data_config(config: TrainConfig, process_count: int | None = None) -> PipelineConfig:
+    """The pipeline config of this process: the global batch split evenly over ``process_count`` processes (by
+    default jax's)."""
+    if process_count is None:
+        import jax
+
+        process_count = jax.process_count()
+    return dataclasses.replace(config.data, batch_size=config.batch_size // process_count)
+
+
 def validate_runtime(config: TrainConfig, *, num_devices: int, process_count: int) -> tuple[int, int, int]:
     """The checks that need the machine; returns the resolved mesh sizes. Runs before anything compiles."""
     data, fsdp, model = config.resolved_mesh(num_devices)

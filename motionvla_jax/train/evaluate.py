@@ -13,7 +13,7 @@ from collections.abc import Iterator, Sequence
 import jax
 import jax.numpy as jnp
 
-from motionvla_jax.train.config import TrainConfig, TrainConfigError
+from motionvla_jax.train.config import TrainConfig, TrainConfigError, data_config
 from motionvla_jax.train.step import finish_metrics
 
 
@@ -24,7 +24,6 @@ class HeldOutEvaluator:
         from motionvla_jax.data.pipeline import build_pipeline
 
         self.config = config
-        from motionvla_jax.train.loop import data_config
 
         data = dataclasses.replace(data_config(config), datasets=tuple(datasets), split=config.eval.split,
                                    augment=False, shuffle=False, num_epochs=None)

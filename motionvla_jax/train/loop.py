@@ -26,7 +26,8 @@ from jax.sharding import NamedSharding, PartitionSpec
 from motionvla_jax.train import checkpoint as ckpt
 from motionvla_jax.train import state as st
 from motionvla_jax.train.metrics import METRICS_FILE
-from motionvla_jax.train.config import MESH_AXES, TrainConfig, TrainConfigError, validate_runtime
+from motionvla_jax.train.config import (MESH_AXES, TrainConfig, TrainConfigError, data_config,  # noqa: F401
+                                        validate_runtime)
 from motionvla_jax.train.step import finish_metrics, make_eval_step, make_train_step, statistics_table
 
 logger = logging.getLogger(__name__)
@@ -82,11 +83,6 @@ def build_mesh(config: TrainConfig):
 
     sizes = validate_runtime(config, num_devices=jax.device_count(), process_count=jax.process_count())
     return make_mesh(sizes, MESH_AXES)
-
-
-def data_config(config: TrainConfig):
-    """The pipeline config of this process: the global batch split evenly over processes."""
-    return dataclasses.replace(config.data, batch_size=config.batch_size // jax.process_count())
 
 
 def reuse_statistics(config: TrainConfig, workdir: Path) -> TrainConfig:
