@@ -26,6 +26,9 @@ def register(subparsers) -> None:
                         help="requests larger than this get an error reply (default 32)")
     parser.add_argument("--max-batch", type=int, default=1,
                         help="run up to this many waiting requests as one batch (default 1)")
+    parser.add_argument("--keepalive-s", type=float, default=None,
+                        help="ping clients every S seconds and drop one silent for S more (default: no pings, so a "
+                             "client busy in its simulator is never dropped)")
     parser.set_defaults(func=_serve)
 
 
@@ -48,11 +51,12 @@ def start_server(args):
     import logging
 
     from motionvla_jax.policy.policy import Policy
-    from motionvla_jax.policy.server import PolicyServer, ServerConfig
+    from motionvla_jax.policy.server import PolicyServer, ServerConfig, check_address
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     config = ServerConfig(host=args.host, port=args.port, max_message_mb=args.max_message_mb,
-                          max_batch=args.max_batch)
+                          max_batch=args.max_batch, keepalive_s=getattr(args, "keepalive_s", None))
+    check_address(config.host, config.port)  # a bad --host/--port is one line now, not after the checkpoint loads
     policy = Policy.from_checkpoint(args.checkpoint, unnorm_key=args.unnorm_key, step=args.step,
                                     temperature=args.temperature, seed=args.seed)
     server = PolicyServer(policy, config)

@@ -120,7 +120,7 @@ class Policy:
     def __init__(self, model, config, statistics: Mapping[str, Any], *, unnorm_key: str | None = None,
                  tokenizer=None, temperature: float = 0.0, seed: int = 0, center_crop: bool | None = None,
                  prompt_len: int | None = None, prompt_bucket: int = 16, checkpoint: str | None = None,
-                 step: int | None = None):
+                 step: int | None = None, observation: Mapping[str, Any] | None = None):
         data = config.data if hasattr(config, "data") else config  # TrainConfig or PipelineConfig
         self.config, self.data_config, self.model = config, data, model
         self.stage = data.stage
@@ -174,6 +174,7 @@ class Policy:
         self._base_key = jax.random.key(seed)
         self._calls = itertools.count()
         self.checkpoint, self.step = checkpoint, step
+        self.observation_facts = dict(observation or {})  # {dataset: facts} the training run recorded
         self._prev_total_ms: float | None = None
 
     @classmethod
@@ -183,7 +184,7 @@ class Policy:
 
         ckpt = load_inference(path, step=step)
         return cls(ckpt.model, ckpt.config, ckpt.statistics, unnorm_key=unnorm_key, checkpoint=str(ckpt.path),
-                   step=int(ckpt.step), **kwargs)
+                   step=int(ckpt.step), observation=ckpt.observation, **kwargs)
 
     @staticmethod
     def _center_crop_params(config: image_ops.AugmentConfig) -> image_ops.AugmentParams:
@@ -197,6 +198,8 @@ class Policy:
     @property
     def metadata(self) -> dict[str, Any]:
         """What a client needs to drive a robot or simulator with this checkpoint (JSON/msgpack-serializable)."""
+        from motionvla_jax.policy.observation import observation_metadata
+
         return {
             "format": METADATA_FORMAT,
             "checkpoint": self.checkpoint, "step": self.step,
@@ -227,6 +230,7 @@ class Policy:
             "motion": {"vocabulary": len(self.grammar.motion_ids), "example": "move forward down, close gripper",
                        "override": self.generates_motion},
             "temperature": self.temperature,
+            "observation": observation_metadata(self, self.observation_facts),
         }
 
     def reset(self) -> None:

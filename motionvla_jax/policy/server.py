@@ -5,6 +5,13 @@ published ``openpi-client``, so speaking it exactly lets them drive a MotionVLA 
 server, a bad request never ends the connection: it gets one text frame naming what was wrong (the client raises it)
 and the loop continues. Model calls run on one worker thread (JAX work is serialized; connections stay responsive on
 the event loop) and requests that wait at the same time are batched up to ``max_batch``.
+
+The metadata frame adds what a client needs to reproduce the training observation (``policy.observation``); a
+request naming another dataset (``unnorm_key``) or sending another robot's state width is refused. No keepalive
+pings by default: a client blocked in its simulator for minutes (creating a LIBERO environment) is normal and
+must not be dropped (``keepalive_s`` turns pings on). An address that cannot be bound (a host name that does not
+resolve, a port in use) is one ``ServerAddressError`` naming it, at once (``check_address`` runs before the
+checkpoint loads).
 """
 
 from __future__ import annotations
@@ -12,14 +19,18 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import dataclasses
+import errno
 import http
 import logging
+import os
+import socket
 import threading
 import time
 
 import numpy as np
 
 from motionvla_jax.policy import wire
+from motionvla_jax.policy.observation import check_request
 from motionvla_jax.policy.policy import Policy, PolicyInputError
 
 logger = logging.getLogger(__name__)
@@ -32,6 +43,9 @@ class ServerConfig:
     port: int = 8000  # 0 = any free port (tests)
     max_message_mb: float = 32.0  # larger requests are answered with an error; 4x this is not read at all
     max_batch: int = 1  # requests waiting together are run as one batch of up to this many
+    # None: no keepalive pings (a client busy in its simulator is never dropped); S: ping every S seconds and drop a
+    # peer that has not answered within S more (dead network peers are then closed)
+    keepalive_s: float | None = None
 
     def __post_init__(self):
         if not 0 <= self.port < 65536:
@@ -40,10 +54,49 @@ class ServerConfig:
             raise ValueError(f"ServerConfig.max_message_mb must be > 0, got {self.max_message_mb}")
         if self.max_batch < 1:
             raise ValueError(f"ServerConfig.max_batch must be >= 1, got {self.max_batch}")
+        if self.keepalive_s is not None and not self.keepalive_s > 0:
+            raise ValueError(f"ServerConfig.keepalive_s must be > 0 or None (no pings), got {self.keepalive_s}")
 
     @property
     def soft_limit(self) -> int:
         return int(self.max_message_mb * 2**20)
+
+
+class ServerAddressError(ValueError):
+    """The server cannot listen on its address; the message names host, port and the reason."""
+
+
+_HINTS = {errno.EADDRINUSE: "another process listens on that port: stop it or pass another --port (0 = any free port)",
+          errno.EACCES: "ports below 1024 need privileges: pass a --port of 1024 or more",
+          errno.EADDRNOTAVAIL: "that address is not one of this machine's: use 127.0.0.1, 0.0.0.0 or an interface's "
+                               "address"}
+
+
+def address_error(host: str, port: int, err: OSError) -> ServerAddressError:
+    if isinstance(err, socket.gaierror):
+        return ServerAddressError(f"cannot listen on ws://{host}:{port}: host {host!r} does not resolve "
+                                  f"({err.strerror or err}); pass --host 127.0.0.1, 0.0.0.0 or a name of this machine")
+    hint = _HINTS.get(err.errno, "")
+    reason = os.strerror(err.errno) if err.errno else str(err)  # asyncio wraps the reason in a longer sentence
+    return ServerAddressError(f"cannot listen on ws://{host}:{port}: {reason}" + (f"; {hint}" if hint else ""))
+
+
+def check_address(host: str, port: int) -> None:
+    """Binds (and releases) every address ``host`` resolves to at ``port``, as the server will, so a bad address
+    is one ``ServerAddressError`` before a checkpoint is loaded."""
+    try:
+        infos = socket.getaddrinfo(host or None, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
+    except socket.gaierror as err:
+        raise address_error(host, port, err) from None
+    for family, kind, proto, _, address in infos:
+        with socket.socket(family, kind, proto) as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as asyncio's create_server does
+            if family == socket.AF_INET6:
+                probe.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 1)
+            try:
+                probe.bind(address)
+            except OSError as err:
+                raise address_error(host, port, err) from None
 
 
 @dataclasses.dataclass
@@ -61,7 +114,8 @@ class PolicyServer:
             raise PolicyInputError(f"checkpoint of stage {policy.stage!r} predicts no actions; serve a finetune or "
                                    "action_only checkpoint")
         self.policy, self.config = policy, config
-        self._metadata = wire.packb(policy.metadata)
+        self._metadata = wire.packb(policy.metadata)  # with its "observation" entry (policy/observation.py)
+        self._error: ServerAddressError | None = None
         self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="motionvla-policy")
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
@@ -77,6 +131,9 @@ class PolicyServer:
         self._thread.start()
         if not self._ready.wait(timeout):
             raise RuntimeError(f"server did not start within {timeout} s")
+        if self._error is not None:
+            self._executor.shutdown(wait=False)
+            raise self._error
         return self
 
     def stop(self) -> None:
@@ -88,6 +145,8 @@ class PolicyServer:
 
     def serve_forever(self) -> None:
         asyncio.run(self._main())
+        if self._error is not None:
+            raise self._error
 
     def wait(self) -> None:
         """Blocks until a started server stops."""
@@ -106,9 +165,16 @@ class PolicyServer:
         self._loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
         self._queue: asyncio.Queue[_Job] = asyncio.Queue()
+        try:
+            server = await serve(self._handle, self.config.host, self.config.port, compression=None,
+                                 max_size=4 * self.config.soft_limit, process_request=self._http,
+                                 ping_interval=self.config.keepalive_s, ping_timeout=self.config.keepalive_s)
+        except OSError as err:  # the address: a name that does not resolve, a port in use, no privilege
+            self._error = address_error(self.config.host, self.config.port, err)
+            self._ready.set()
+            return
         worker = asyncio.create_task(self._worker())
-        async with serve(self._handle, self.config.host, self.config.port, compression=None,
-                         max_size=4 * self.config.soft_limit, process_request=self._http) as server:
+        async with server:
             self.port = server.sockets[0].getsockname()[1]
             logger.info("serving %s on ws://%s:%d", self.policy.checkpoint or "policy", self.config.host, self.port)
             self._ready.set()
@@ -159,7 +225,11 @@ class PolicyServer:
         if len(message) > self.config.soft_limit:
             raise wire.WireError(f"message of {len(message)} bytes is larger than the server's limit of "
                                  f"{self.config.soft_limit} bytes (--max-message-mb)")
-        return wire.parse_request(wire.unpackb(message))
+        obj = wire.unpackb(message)
+        request = wire.parse_request(obj)
+        keys = {k.decode("utf-8", "replace") if isinstance(k, bytes) else k: v for k, v in obj.items()}
+        check_request(self.policy, keys, request.state)
+        return request
 
     # ---- the model worker -----------------------------------------------------------------------------------------
     async def _worker(self) -> None:

@@ -7,7 +7,8 @@ One step directory ``WORKDIR/checkpoints/STEP`` holds four items:
 * ``state``: the optimizer state and the step (resuming also restores ``params``); a LoRA run's state also holds
   its ``adapters`` (its only trained params; its frozen base is rebuilt from ``init`` on resume);
 * ``assets``: JSON with the resolved ``TrainConfig``, every dataset's statistics in the OpenVLA
-  ``dataset_statistics.json`` shape, and the tokenizer facts;
+  ``dataset_statistics.json`` shape, the tokenizer facts and what each dataset's frames looked like
+  (``observation``, ``train.data_facts``: camera, stored size, JPEG quality; the policy server's metadata);
 * ``data``: the grain iterator state of every process (one JSON file per process).
 
 Saves are asynchronous and atomic (orbax writes a temporary directory and renames it when every item is done), so a
@@ -54,8 +55,12 @@ def manager(workdir: str | os.PathLike, *, keep: int = 3, async_save: bool = Tru
     return ocp.CheckpointManager(directory, options=options)
 
 
-def assets_dict(config: TrainConfig, statistics: Mapping[str, Any], tokenizer: Mapping[str, Any]) -> dict:
-    return {"config": config.to_dict(), "dataset_statistics": dict(statistics), "tokenizer": dict(tokenizer)}
+def assets_dict(config: TrainConfig, statistics: Mapping[str, Any], tokenizer: Mapping[str, Any],
+                observation: Mapping[str, Any] | None = None) -> dict:
+    out = {"config": config.to_dict(), "dataset_statistics": dict(statistics), "tokenizer": dict(tokenizer)}
+    if observation is not None:
+        out["observation"] = dict(observation)
+    return out
 
 
 def save(mgr: ocp.CheckpointManager, step: int, *, params: dict, state: dict, assets: dict,
@@ -116,6 +121,48 @@ def newest_usable(mgr: ocp.CheckpointManager, step: int | None, attempt):
     raise CheckpointError("no checkpoint could be restored: " + "; ".join(errors))
 
 
+DAMAGED_TAG = ".damaged-"
+
+
+def set_aside_damaged(mgr: ocp.CheckpointManager, restored: int) -> list[tuple[int, Path]]:
+    """Renames every step newer than ``restored`` (the ones a restore fell back past) to
+    ``checkpoints/STEP.damaged-<UTC time>``, a name orbax does not read as a step, and reloads ``mgr``: the run can
+    save those steps again instead of dying on ``Checkpoint for step N already exists``. Returns ``(step, new path)``
+    per moved step, each logged in one line. Call on the primary process only; ``mgr.reload()`` on the others."""
+    import time
+
+    moved = []
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    for step in sorted(s for s in mgr.all_steps() if s > restored):
+        source = Path(mgr.directory) / str(step)
+        target = source.with_name(f"{step}{DAMAGED_TAG}{stamp}")
+        os.rename(source, target)
+        logger.warning("%s could not be restored: moved aside to %s (training goes on from step %d)", source, target,
+                       restored)
+        moved.append((step, target))
+    mgr.reload()
+    return moved
+
+
+def newest_assets_config(workdir: str | os.PathLike) -> tuple[dict, str] | None:
+    """``(config dict, file)`` from the ``assets`` item of the newest step directory that holds a readable one,
+    read as plain JSON (no orbax restore), or None."""
+    import json
+
+    directory = checkpoint_dir(workdir)
+    steps = sorted((int(p.name) for p in directory.iterdir() if p.name.isdigit()), reverse=True) \
+        if directory.is_dir() else []
+    for step in steps:
+        path = directory / str(step) / ASSETS / "metadata"
+        try:
+            config = json.loads(path.read_text()).get("config")
+        except (OSError, ValueError, AttributeError):
+            continue
+        if isinstance(config, dict):
+            return config, str(path)
+    return None
+
+
 def base_statistics(path: str | os.PathLike, sources: Mapping[str, str]) -> dict[str, dict]:
     """``{dataset: statistics entry}`` taken from the ``assets`` of the checkpoint at ``path`` (a workdir's newest
     usable step, or a step directory): entry ``sources[dataset]`` of its ``dataset_statistics``. A name the base
@@ -148,6 +195,7 @@ class InferenceCheckpoint:
     tokenizer: dict[str, Any]
     step: int
     path: str
+    observation: dict[str, Any] = dataclasses.field(default_factory=dict)  # {dataset: facts}; {} before they were kept
 
 
 def locate(path: str | os.PathLike, step: int | None) -> tuple[Path, int | None]:
@@ -185,7 +233,8 @@ def load_inference(path: str | os.PathLike, *, step: int | None = None, mesh=Non
         found, (config, model, assets) = newest_usable(mgr, step, attempt)
     return InferenceCheckpoint(config=config, model=model, statistics=dict(assets["dataset_statistics"]),
                                tokenizer=dict(assets.get("tokenizer", {})), step=int(found),
-                               path=str(checkpoint_dir(workdir) / str(found)))
+                               path=str(checkpoint_dir(workdir) / str(found)),
+                               observation=dict(assets.get("observation") or {}))
 
 
 def _inference_target(config: TrainConfig, mesh):
