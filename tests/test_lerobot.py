@@ -113,7 +113,7 @@ def test_frames_are_exact_against_parquet_timestamps_and_actions_standardized(da
 
 def test_source_pickles_and_a_timestamp_off_the_frame_grid_names_file_and_step(data_dir, tmp_path):
     root, _, _ = data_dir
-    source = LeRobotSource(NAME, root, "train")
+    source = sources.open_dataset(NAME, root, "train")
     clone = pickle.loads(pickle.dumps(source))
     np.testing.assert_array_equal(clone[1].images, source[1].images)
     table = pq.read_table(root / NAME / "data" / "chunk-000" / "file-000.parquet")
@@ -127,7 +127,7 @@ def test_source_pickles_and_a_timestamp_off_the_frame_grid_names_file_and_step(d
                    broken / NAME / "data" / "chunk-000" / "file-000.parquet")
     with pytest.raises(MissingFieldError, match=r"file .*file-000\.mp4, episode 1, step 3, field "
                                                 r"'observation.images.front': no video frame within"):
-        LeRobotSource(NAME, broken)[1]
+        sources.open_dataset(NAME, broken)[1]
 
 
 def test_declaration_is_checked_against_info_json(data_dir, tmp_path):

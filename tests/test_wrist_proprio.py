@@ -12,7 +12,7 @@ from flax import nnx
 from test_policy import DATASET, STATS, data_config, random_module
 
 from motionvla_jax.batch import Batch
-from motionvla_jax.data import augment, fixtures, pipeline, registry
+from motionvla_jax.data import augment, fixtures, pipeline, registry, sources
 from motionvla_jax.data.errors import UnknownInputError
 from motionvla_jax.data.normalize import normalize_actions
 from motionvla_jax.data.pipeline_config import PipelineConfig
@@ -354,7 +354,6 @@ def test_lerobot_wrist_video_and_proprio_through_the_pipeline(tmp_path):
     from test_lerobot import DECLARATION, FPS, LENGTHS, NAME, write_lerobot
 
     from motionvla_jax.data import declared
-    from motionvla_jax.data.lerobot import LeRobotSource
 
     _, state = write_lerobot(tmp_path, np.random.default_rng(0))
     base, wrist_key = tmp_path / NAME, "observation.images.wrist"
@@ -381,12 +380,12 @@ def test_lerobot_wrist_video_and_proprio_through_the_pipeline(tmp_path):
     declaration = base / declared.DECLARATION_FILE
     declaration.write_text(json.dumps({**DECLARATION, "wrist_image_key": wrist_key, "proprio_key": "observation.state"}))
 
-    episode = LeRobotSource(NAME, tmp_path, wrist=True)[1]
+    episode = sources.open_dataset(NAME, tmp_path, wrist=True)[1]
     start = LENGTHS[0]
     levels = episode.wrist_images[:, 0, 0, 0].astype(int)  # yuv420 rounds by 1; neighbouring frames differ by 9
     assert np.abs(levels - (240 - 9 * (start + np.arange(LENGTHS[1])))).max() <= 2
     np.testing.assert_allclose(episode.proprio, state[start:])
-    assert LeRobotSource(NAME, tmp_path)[1].wrist_images is None  # the wrist video is decoded only when asked for
+    assert sources.open_dataset(NAME, tmp_path)[1].wrist_images is None  # the wrist video is decoded only when asked for
     config = PipelineConfig(datasets=(NAME,), data_dir=str(tmp_path), stage="finetune", batch_size=4, seq_len=96,
                             image_size=28, augment=False, shuffle=False, wrist_camera=True, state=True, strict=True)
     built = pipeline.build_pipeline(config, process_index=0, process_count=1)
@@ -400,11 +399,11 @@ def test_lerobot_wrist_video_and_proprio_through_the_pipeline(tmp_path):
     # a declared key the dataset does not store: one line naming the declaration's key and info.json
     declaration.write_text(json.dumps({**DECLARATION, "wrist_image_key": "observation.images.side"}))
     with pytest.raises(declared.DeclarationError, match="observation.images.side: declared as the wrist camera") as err:
-        LeRobotSource(NAME, tmp_path, wrist=True)
+        sources.open_dataset(NAME, tmp_path, wrist=True)
     assert len(str(err.value).splitlines()) == 1
     declaration.write_text(json.dumps(DECLARATION))  # no wrist key declared at all
     with pytest.raises(UnknownInputError, match=f"'{NAME}'.*add \"wrist_image_key\" to its declaration"):
-        LeRobotSource(NAME, tmp_path, wrist=True)
+        sources.open_dataset(NAME, tmp_path, wrist=True)
 
 
 def test_step_flops_count_every_camera():

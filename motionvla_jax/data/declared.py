@@ -8,7 +8,7 @@ inspect, the motion labeler and the grain pipeline use it unchanged.
 
 The declaration states the action encoding (end-effector delta or absolute target, euler / quaternion /
 axis-angle rotation, the gripper's range and which end is open, relative or to binarize) and the state layout.
-The standardization is built from the registry's own helpers (``data.transforms``, ``registry._cat/_state``).
+The standardization is built from the registry's own helpers (``data.transforms``, ``spec.cat/ee_state``).
 Every problem, in the file itself or against the dataset's own features (tfds ``features.json`` or LeRobot
 ``meta/info.json``), is one line naming the file and the key; all of them are reported together.
 """
@@ -24,7 +24,10 @@ from typing import Any
 
 import numpy as np
 
+from motionvla_jax.data import lerobot
 from motionvla_jax.data import transforms as tr
+from motionvla_jax.data.rlds_layout import VERSION_PATTERN, rlds_feature
+from motionvla_jax.data.spec import ACTION_DIMENSIONS, ALL, DatasetSpec, Standardized, cat, ee_state
 from motionvla_jax.data.steps import StepTable
 
 DECLARATION_FILE = "motionvla_dataset.json"
@@ -108,13 +111,11 @@ class DeclaredStandardize:
     state: PoseLayout | None
 
     def __call__(self, steps: StepTable):
-        from motionvla_jax.data.registry import ALL, Standardized, _cat, _state
-
         a = _vector(steps, self.action)
         gripper = self.gripper.apply(a[:, self.action.gripper_at])[:, None]
         s = _vector(steps, self.state) if self.state is not None else None
         if self.encoding == "delta":
-            actions = _cat(self.action.position(a), self.action.euler(a), gripper)
+            actions = cat(self.action.position(a), self.action.euler(a), gripper)
         else:  # absolute target pose -> delta from the current state, rotation composed in the base frame
             if self.action.rotation == "none":  # position targets only: the orientation is not commanded
                 d_rot = np.zeros((len(a), 3), np.float32)
@@ -122,8 +123,8 @@ class DeclaredStandardize:
                 r_target = tr.matrix_from_euler(self.action.euler(a))
                 r_state = tr.matrix_from_euler(self.state.euler(s))
                 d_rot = tr.euler_from_matrix(r_target @ np.swapaxes(r_state, -1, -2))
-            actions = _cat(self.action.position(a) - self.state.position(s), d_rot, gripper)
-        states = _state(self.state.position(s), self.state.euler(s), actions) if s is not None else None
+            actions = cat(self.action.position(a) - self.state.position(s), d_rot, gripper)
+        states = ee_state(self.state.position(s), self.state.euler(s), actions) if s is not None else None
         return Standardized(actions, states, ALL)
 
 
@@ -195,8 +196,6 @@ _TOP_KEYS = {"name", "format", "versions", "fps", "image_key", "instruction_key"
 def parse(declaration: Mapping[str, Any], file: str | os.PathLike, *, expected_name: str | None = None):
     """A declaration dict -> ``DatasetSpec``; every problem is one line ``FILE: key: reason`` in one
     ``DeclarationError``."""
-    from motionvla_jax.data.registry import DatasetSpec
-
     f = str(file)
     problems: list[str] = []
     if not isinstance(declaration, Mapping):
@@ -215,8 +214,6 @@ def parse(declaration: Mapping[str, Any], file: str | os.PathLike, *, expected_n
     if not isinstance(versions, list) or not versions or not all(isinstance(v, str) for v in versions):
         problems.append(f"{f}: versions: a non-empty list of version strings like [\"1.0.0\"], got {versions!r}")
     elif source_format == "rlds":
-        from motionvla_jax.data.sources import VERSION_PATTERN
-
         for v in versions:
             if not VERSION_PATTERN.fullmatch(v):
                 problems.append(f"{f}: versions: {v!r} is not MAJOR.MINOR.PATCH")
@@ -257,6 +254,10 @@ def parse(declaration: Mapping[str, Any], file: str | os.PathLike, *, expected_n
     if problems:
         raise DeclarationError(problems)
     text = json.dumps(declaration, sort_keys=True)
+    if source_format == "lerobot":  # the reader's source is part of what the statistics cache depends on
+        import inspect
+
+        text = inspect.getsource(lerobot) + text
     check = check_rlds_features if source_format == "rlds" else check_lerobot_features
     return DatasetSpec(name=name, versions=tuple(versions), fps=float(fps), image_key=image_key,
                        instruction_key=instruction_key,
@@ -336,29 +337,6 @@ def _check(spec, file: str, lookup: Callable[[str], tuple[str, tuple[int, ...]] 
         need(fn.state.key, ("number",), "state", fn.state.width)
     if problems:
         raise DeclarationError([f"{line} (declaration {spec.declaration})" for line in problems])
-
-
-def rlds_feature(features, key: str) -> tuple[str, tuple[int, ...]] | None:
-    """``(kind, shape)`` of step feature ``key`` ("observation/wrist_image") of a tfds ``FeaturesDict``, kind in
-    image / text / number / other; None when the dataset has no such feature."""
-    import tensorflow_datasets as tfds
-
-    node = features["steps"]
-    node = getattr(node, "feature", node)
-    for part in key.split("/"):
-        if not isinstance(node, tfds.features.FeaturesDict) or part not in node.keys():
-            return None
-        node = node[part]
-    if isinstance(node, tfds.features.Image):
-        return "image", tuple(node.shape)
-    if isinstance(node, tfds.features.Text):
-        return "text", ()
-    if isinstance(node, tfds.features.Tensor):
-        dtype = np.dtype(node.np_dtype)
-        if np.issubdtype(dtype, np.number):
-            return "number", tuple(node.shape)
-        return str(dtype), tuple(node.shape)
-    return type(node).__name__, ()
 
 
 def check_rlds_features(spec, features, file: str | os.PathLike) -> None:

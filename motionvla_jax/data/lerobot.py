@@ -26,9 +26,9 @@ from typing import Any
 
 import numpy as np
 
-from motionvla_jax.data import registry
 from motionvla_jax.data.episode import StandardEpisode
 from motionvla_jax.data.errors import CorruptRecordError, DatasetNotFoundError, MissingFieldError, ShapeError
+from motionvla_jax.data.spec import DatasetSpec
 
 TOLERANCE_S = 1e-4  # LeRobot's own default tolerance between a frame time and a wanted timestamp
 
@@ -76,12 +76,14 @@ def parse_split(spec: str, total: int, file: Path) -> range:
 
 
 class LeRobotSource(Sequence):
-    """``StandardEpisode`` per episode of a declared LeRobot v3 dataset at ``DATA_DIR/NAME`` (picklable)."""
+    """``StandardEpisode`` per episode of a declared LeRobot v3 dataset (its ``DatasetSpec``) at ``DATA_DIR/NAME``
+    (picklable)."""
 
-    def __init__(self, name: str, data_dir: str | os.PathLike, split: str = "train", *, version: str | None = None,
-                 tolerance_s: float = TOLERANCE_S, wrist: bool = False):
+    def __init__(self, spec: DatasetSpec, data_dir: str | os.PathLike, split: str = "train", *,
+                 version: str | None = None, tolerance_s: float = TOLERANCE_S, wrist: bool = False):
         del version  # LeRobot datasets are not versioned on disk; accepted so callers treat both sources alike
-        self.spec = registry.get(name, data_dir)
+        self.spec = spec
+        name = spec.name
         if self.spec.source_format != "lerobot":
             raise LeRobotFormatError(f"dataset {name!r} is not declared with \"format\": \"lerobot\"")
         self.path = Path(data_dir) / name

@@ -17,41 +17,23 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from motionvla_jax.data import registry
+from motionvla_jax.data import registry, rlds_layout
 from motionvla_jax.data.episode import StandardEpisode
+from motionvla_jax.data.lerobot import LeRobotSource
+from motionvla_jax.data.rlds_layout import VERSION_PATTERN, check_version, rlds_feature  # noqa: F401  (re-exported)
+from motionvla_jax.data.spec import DatasetSpec
 from motionvla_jax.data.errors import CorruptRecordError, DataError, DatasetNotFoundError
 
 
-def dataset_dir(name: str, data_dir: str | os.PathLike, version: str | None = None) -> Path:
-    """``DATA_DIR/NAME/VERSION`` of a registered dataset, checking that it holds a prepared tfds dataset.
-
-    Without ``version`` the registry's release versions are tried newest first.
-    """
-    spec = registry.get(name, data_dir)
-    root = Path(data_dir) / name
-    if version is not None:
-        check_version(version)
-    candidates = (version,) if version else spec.versions
-    for candidate in candidates:
-        path = root / candidate
-        if (path / "dataset_info.json").is_file():
-            return path
-    found = sorted(p.name for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
-    raise DatasetNotFoundError(
-        f"dataset {name!r}: no dataset_info.json under {root}/{{{','.join(candidates)}}} "
-        f"(found versions: {found or 'none'}); expected the tfds layout DATA_DIR/NAME/VERSION/")
+def dataset_dir(dataset: str | DatasetSpec, data_dir: str | os.PathLike, version: str | None = None) -> Path:
+    """``DATA_DIR/NAME/VERSION`` of a dataset (a spec, or a name looked up here), a prepared tfds dataset."""
+    return rlds_layout.dataset_dir(resolve(dataset, data_dir), data_dir, version)
 
 
-VERSION_PATTERN = re.compile(r"[0-9]+\.[0-9]+\.[0-9]+")
-
-
-def check_version(version: str) -> str:
-    """A tfds version ``MAJOR.MINOR.PATCH``; anything else (``../..``, ``1.0.0/x``) is refused before it is joined
-    to a path, so a version can never point outside ``DATA_DIR/NAME``."""
-    if not isinstance(version, str) or not VERSION_PATTERN.fullmatch(version):
-        raise ValueError(f"--version {version!r}: a dataset version is MAJOR.MINOR.PATCH (like 0.1.0), "
-                         "not a path")
-    return version
+def resolve(dataset: str | DatasetSpec, data_dir: str | os.PathLike | None) -> DatasetSpec:
+    """A spec as given, or the registry's for a name: the readers' entry points take either, so a caller that
+    already holds the spec (the pipeline's ``ResolvedDataset``) never has it looked up again."""
+    return dataset if isinstance(dataset, DatasetSpec) else registry.get(dataset, data_dir)
 
 
 def _image_skip_decoders(features) -> dict:
@@ -391,13 +373,13 @@ class StandardSource(Sequence):
     ``features.json`` when opened, so a dataset without it fails with one line instead of every episode skipping.
     """
 
-    def __init__(self, name: str, data_dir: str | os.PathLike, split: str = "train", *, version: str | None = None,
-                 verify_crc: bool = True, wrist: bool = False):
-        self.spec = registry.get(name, data_dir)
+    def __init__(self, dataset: str | DatasetSpec, data_dir: str | os.PathLike, split: str = "train", *,
+                 version: str | None = None, verify_crc: bool = True, wrist: bool = False):
+        self.spec = spec = resolve(dataset, data_dir)
         self.wrist = bool(wrist)
         if self.wrist:
             self.spec.require_key("wrist_image_key")
-        self.raw = EpisodeSource(dataset_dir(name, data_dir, version), split, verify_crc=verify_crc)
+        self.raw = EpisodeSource(rlds_layout.dataset_dir(spec, data_dir, version), split, verify_crc=verify_crc)
         if self.spec.check_features is not None:  # a declared dataset: its declaration against features.json
             self.spec.check_features(self.spec, self.raw.info.features, self.raw.path / "features.json")
         if self.wrist:
@@ -413,7 +395,6 @@ class StandardSource(Sequence):
 
 def check_input_feature(spec, features, field: str, kind: str, file: Path) -> None:
     """The dataset stores the optional input ``field`` (``wrist_image_key``/``proprio_key``) names, of ``kind``."""
-    from motionvla_jax.data.declared import rlds_feature
     from motionvla_jax.data.errors import UnknownInputError
 
     key = spec.require_key(field)
@@ -424,11 +405,11 @@ def check_input_feature(spec, features, field: str, kind: str, file: Path) -> No
                                 f"the dataset has {stored}")
 
 
-def open_dataset(name: str, data_dir: str | os.PathLike, split: str = "train", **kwargs) -> Sequence[StandardEpisode]:
-    """Standardized episodes of dataset ``name`` under ``data_dir``: tfds layout, or a declared LeRobot dataset
-    (``wrist=True``: with the wrist camera)."""
-    if registry.get(name, data_dir).source_format == "lerobot":
-        from motionvla_jax.data.lerobot import LeRobotSource
-
-        return LeRobotSource(name, data_dir, split, **{k: v for k, v in kwargs.items() if k != "verify_crc"})
-    return StandardSource(name, data_dir, split, **kwargs)
+def open_dataset(dataset: str | DatasetSpec, data_dir: str | os.PathLike, split: str = "train",
+                 **kwargs) -> Sequence[StandardEpisode]:
+    """Standardized episodes of a dataset (its spec, or a name looked up here once) under ``data_dir``: tfds
+    layout, or a declared LeRobot dataset (``wrist=True``: with the wrist camera)."""
+    spec = resolve(dataset, data_dir)
+    if spec.source_format == "lerobot":
+        return LeRobotSource(spec, data_dir, split, **{k: v for k, v in kwargs.items() if k != "verify_crc"})
+    return StandardSource(spec, data_dir, split, **kwargs)

@@ -19,6 +19,7 @@ import numpy as np
 from motionvla_jax import atomic
 from motionvla_jax.data import cache, registry
 from motionvla_jax.data.errors import DataError
+from motionvla_jax.data.spec import ACTION_DIMENSIONS
 from motionvla_jax.motion.magnitude import MAX_ABS_VALUE
 
 # EEF_POS: six normalized dims, the gripper (absolute 0/1) is not normalized.
@@ -126,9 +127,6 @@ def dataset_statistics(name: str, data_dir: str | os.PathLike, *, split: str = "
     except OSError as err:  # the cache only saves time: an unwritable one is said, not fatal
         print(f"stats {name}: cache not written ({err})", file=stream)
     return entry
-
-
-ACTION_DIMENSIONS = ("dx", "dy", "dz", "droll", "dpitch", "dyaw", "gripper")
 
 
 def narrow_dimensions(entry: dict, *, atol: float = 1e-6, rtol: float = 1e-3) -> list[str]:
