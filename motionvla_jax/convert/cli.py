@@ -33,10 +33,17 @@ def register(subparsers) -> None:
     imp.set_defaults(func=_import_hf)
 
     ver = commands.add_parser("verify", help="compare our forward pass with transformers on random inputs")
-    ver.add_argument("hf_dir", help="HF checkpoint directory (config.json + safetensors) to compare against")
+    ver.add_argument("hf_dir", help="HF checkpoint directory (config.json + safetensors) to compare against, a "
+                                    "Prismatic / MiniVLA run or .pt, or an OpenVLA HF directory")
     ver.add_argument("--tol", type=float, default=None, help="max abs difference allowed (default: per kind)")
     ver.add_argument("--seed", type=int, default=0)
+    ver.add_argument("--heads", default=None, metavar="llm=N,dino=N,siglip=N",
+                     help="Prismatic / OpenVLA checkpoints: see import-prismatic")
     ver.set_defaults(func=_verify)
+
+    from motionvla_jax.convert import prismatic_cli
+
+    prismatic_cli.register(commands)  # import-prismatic / import-openvla, export-prismatic
 
     exp = commands.add_parser("export-hf", help="our qwen2 checkpoint (import-hf output) -> HF safetensors")
     exp.add_argument("ckpt_dir", help="directory written by import-hf")
@@ -80,6 +87,10 @@ def _import_hf(args: argparse.Namespace) -> int:
 
 
 def _verify(args: argparse.Namespace) -> int:
+    from motionvla_jax.convert import prismatic_cli
+
+    if prismatic_cli.is_prismatic(args.hf_dir):
+        return prismatic_cli.verify(args)
     kind, module = _detect(args.hf_dir)
     tol = args.tol if args.tol is not None else getattr(module, "VERIFY_TOLERANCE", 1e-4)
     diff = module.verify(args.hf_dir, seed=args.seed)

@@ -85,7 +85,7 @@ class PreparedCheckpoint:
     """A checkpoint reader as the mapping engine should see it at import.
 
     ``replaced`` holds tensors rewritten at import (a resampled or folded position table) under their
-    checkpoint names; names matching ``skip`` (regexes) are hidden because the model deliberately has no
+    checkpoint names, or derived ones under new names (timm's fused qkv cut into q, k, v); names matching ``skip`` (regexes) are hidden because the model deliberately has no
     place for them (heads, final norms, blocks after the feature block). ``skipped`` lists what was hidden.
     """
 
@@ -97,7 +97,7 @@ class PreparedCheckpoint:
         self._replaced = dict(replaced)
         names = reader.keys()
         self.skipped = sorted(n for n in names if any(p.fullmatch(n) for p in patterns))
-        self._keys = sorted(set(names) - set(self.skipped))
+        self._keys = sorted((set(names) - set(self.skipped)) | set(self._replaced))
 
     def keys(self) -> list[str]:
         return list(self._keys)
