@@ -31,6 +31,10 @@ class OutputExistsError(ValueError):
     """An output directory that already holds a converted checkpoint."""
 
 
+class ConvertedCheckpointError(ValueError):
+    """A converted checkpoint whose ``params/`` cannot be restored (truncated, missing or damaged orbax files)."""
+
+
 def kind_module(kind: str):
     if kind not in KIND_MODULES:
         raise UnknownCheckpointKindError(f"unknown checkpoint kind {kind!r}; known: {sorted(KIND_MODULES)}")
@@ -127,15 +131,52 @@ def load_converted(out_dir: str | os.PathLike, abstract_state: Any | None = None
     meta = read_converted_config(config_path)
     checkpointer = ocp.StandardCheckpointer()
     params_dir = os.path.join(out_dir, PARAMS_DIR)
+    if not os.path.isdir(params_dir):
+        raise ConvertedCheckpointError(f"{params_dir}: missing (the converted params; written by import-hf)")
     try:
         if abstract_state is None:
             return meta["kind"], meta["config"], checkpointer.restore(params_dir)
         restored = checkpointer.restore(params_dir, nnx.to_pure_dict(abstract_state))
-    except (ValueError, OSError):
-        raise
-    except Exception as err:  # noqa: BLE001 - orbax/tensorstore errors for damaged or missing arrays
-        raise ValueError(f"{params_dir}: cannot restore the params ({type(err).__name__}: "
-                         f"{str(err).splitlines()[0][:300] if str(err) else ''})") from None
+    except Exception as err:  # noqa: BLE001 - orbax/tensorstore errors (a bare JSONDecodeError among them)
+        drop_closed_loop_callbacks()
+        raise ConvertedCheckpointError(f"{params_dir}: cannot restore the params ({restore_error_text(err)})") from None
     state = jax.tree.map(lambda x: x, abstract_state)  # a fresh State, so the caller's target stays abstract
     nnx.replace_by_pure_dict(state, restored)
     return meta["kind"], meta["config"], state
+
+
+def restore_error_text(err: BaseException) -> str:
+    """An orbax/tensorstore restore error in one short line: its type and first line, without the tensorstore
+    spec JSON it appends (``[tensorstore_spec=...]``); the message names the damaged file where tensorstore does."""
+    import re
+
+    lines = str(err).split(" [tensorstore_spec=")[0].splitlines()
+    first = lines[0].strip() if lines else ""
+    if not first:
+        return type(err).__name__
+    text = first[:300] + ("..." if len(first) > 300 else "")
+    files = re.findall(r'local file "([^"]+)"', first)  # the innermost file tensorstore names is the damaged one
+    if files and files[-1] not in text:
+        text += f" (file {files[-1]})"
+    return f"{type(err).__name__}: {text}"
+
+
+def drop_closed_loop_callbacks() -> None:
+    """After a failed orbax restore, tensorstore reads still in flight finish on its own threads and call into the
+    asyncio loop that orbax has already closed: each prints a ``RuntimeError: Event loop is closed`` traceback
+    (an unraisable exception) after the one error line, at random. From then on those, and only those, are dropped
+    (``sys.unraisablehook``); every other unraisable exception still reaches the hook that was there."""
+    import sys
+
+    previous = sys.unraisablehook
+    if getattr(previous, "drops_closed_loop", False):
+        return
+
+    def hook(unraisable):
+        value = unraisable.exc_value
+        if unraisable.object is None and isinstance(value, RuntimeError) and str(value) == "Event loop is closed":
+            return
+        previous(unraisable)
+
+    hook.drops_closed_loop = True
+    sys.unraisablehook = hook

@@ -11,6 +11,8 @@ import os
 import sys
 import time
 
+from motionvla_jax import flags
+
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser("convert", help="convert Hugging Face checkpoints to and from our format")
@@ -20,13 +22,15 @@ def register(subparsers) -> None:
     imp.add_argument("hf_dir", help="directory with config.json and model.safetensors (or an index + shards)")
     imp.add_argument("--out", required=True, help="output directory (created; must not hold params/ yet)")
     imp.add_argument(
-        "--action-tokens", type=int, default=0, metavar="N",
+        "--action-tokens", type=flags.non_negative_int, default=0, metavar="N",
         help="qwen2 only: set N rows from --action-begin on to the mean embedding (0 = leave the vocabulary)",
     )
-    imp.add_argument("--action-begin", type=int, default=151665, help="first action token id (default 151665)")
-    imp.add_argument("--rows", type=int, default=None, help="qwen2 only: embedding rows after resize (default: keep)")
+    imp.add_argument("--action-begin", type=flags.non_negative_int, default=151665,
+                     help="first action token id (default 151665)")
+    imp.add_argument("--rows", type=flags.positive_int, default=None,
+                     help="qwen2 only: embedding rows after resize (default: keep)")
     imp.add_argument(
-        "--image-size", type=int, default=None, metavar="PX",
+        "--image-size", type=flags.positive_int, default=None, metavar="PX",
         help="siglip/dinov2 only: resample the position embedding once to this input size (e.g. 224 for a 518 px "
              "DINOv2 checkpoint; default: the checkpoint's own size)",
     )
@@ -35,8 +39,9 @@ def register(subparsers) -> None:
     ver = commands.add_parser("verify", help="compare our forward pass with transformers on random inputs")
     ver.add_argument("hf_dir", help="HF checkpoint directory (config.json + safetensors) to compare against, a "
                                     "Prismatic / MiniVLA run or .pt, or an OpenVLA HF directory")
-    ver.add_argument("--tol", type=float, default=None, help="max abs difference allowed (default: per kind)")
-    ver.add_argument("--seed", type=int, default=0)
+    ver.add_argument("--tol", type=flags.non_negative_float, default=None,
+                     help="max abs difference allowed (default: per kind)")
+    ver.add_argument("--seed", type=flags.seed, default=0, help="seed of the random inputs (default 0)")
     ver.add_argument("--heads", default=None, metavar="llm=N,dino=N,siglip=N",
                      help="Prismatic / OpenVLA checkpoints: see import-prismatic")
     ver.set_defaults(func=_verify)
@@ -48,7 +53,8 @@ def register(subparsers) -> None:
     exp = commands.add_parser("export-hf", help="our qwen2 checkpoint (import-hf output) -> HF safetensors")
     exp.add_argument("ckpt_dir", help="directory written by import-hf")
     exp.add_argument("--out", required=True, help="output directory for config.json + safetensors")
-    exp.add_argument("--max-shard-mb", type=float, default=None, help="split into shards of at most this size")
+    exp.add_argument("--max-shard-mb", type=flags.positive_float, default=None,
+                     help="split into shards of at most this many MiB (> 0; default: one file)")
     exp.set_defaults(func=_export_hf)
 
 
@@ -116,7 +122,7 @@ def _export_hf(args: argparse.Namespace) -> int:
     except (TypeError, ValueError) as err:
         raise ValueError(f"{config_path}: 'config' is not a valid qwen2 config ({err})") from None
     _, _, state = load_converted(args.ckpt_dir, abstract_state(cfg))
-    shard = None if args.max_shard_mb is None else int(args.max_shard_mb * 2**20)
-    files = export_hf(cfg, state, args.out, max_shard_bytes=shard)
+    shard = None if args.max_shard_mb is None else max(1, int(args.max_shard_mb * 2**20))
+    files = export_hf(cfg, state, args.out, max_shard_bytes=shard, source=os.path.join(args.ckpt_dir, "params"))
     print(json.dumps({"out": os.path.abspath(args.out), "files": files}))
     return 0

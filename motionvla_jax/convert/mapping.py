@@ -148,6 +148,33 @@ def fill_state(abstract_state: Any, values: Mapping[str, Array]) -> Any:
     return nnx.from_flat_state(leaves)
 
 
+class NonFiniteTensorError(MappingError):
+    """A weight holding NaN or inf: refused on import and export, naming the tensor and its file."""
+
+
+def check_finite(array: Array, what: str, where: str, *, cast: str | None = None) -> None:
+    """Raises ``NonFiniteTensorError`` when a floating ``array`` holds NaN or inf (``cast``: the dtype it was just
+    cast to, where a finite value beyond that dtype's range became inf). One pass over the values."""
+    finite = np.isfinite(array)
+    if finite.all():
+        return
+    bad = int(finite.size - np.count_nonzero(finite))
+    first = tuple(int(i) for i in np.unravel_index(int(np.argmin(finite.reshape(-1))), array.shape))
+    after = f" after the cast to {cast} (finite values beyond its range)" if cast else ""
+    raise NonFiniteTensorError(f"{where}: {what} holds {bad} NaN/inf value(s) of {finite.size}{after}, first at "
+                               f"index {first}; the weights are damaged")
+
+
+def _file_of(reader: Any, name: str, source: str) -> str:
+    """The file holding tensor ``name`` where the reader knows it (safetensors shards), else ``source``."""
+    import os
+
+    try:
+        return os.path.join(source, reader.file_of(name))
+    except (AttributeError, KeyError, TypeError):
+        return source
+
+
 def _first_match(rules: Sequence[Rule], name: str, hf_side: bool) -> tuple[Rule, str] | None:
     for rule in rules:
         other = rule.match_hf(name) if hf_side else rule.match_ours(name)
@@ -192,7 +219,10 @@ def import_tensors(
             continue
         source_of[ours] = hf_name
         target = targets[ours]
-        array = np.asarray(rule.transform.to_ours(reader.get(hf_name), tuple(target.shape)))
+        raw = np.asarray(reader.get(hf_name))
+        if _is_float(raw.dtype):  # a NaN/inf weight would import fine and train or serve garbage
+            check_finite(raw, f"tensor {hf_name!r}", _file_of(reader, hf_name, source))
+        array = np.asarray(rule.transform.to_ours(raw, tuple(target.shape)))
         if tuple(array.shape) != tuple(target.shape):
             errors.append(
                 f"tensor {hf_name!r} -> {ours!r}: shape {tuple(array.shape)} after {rule.transform.name}, "
@@ -203,7 +233,11 @@ def import_tensors(
             if not (_is_float(array.dtype) and _is_float(target.dtype)):
                 errors.append(f"tensor {hf_name!r} -> {ours!r}: dtype {array.dtype}, model expects {target.dtype}")
                 continue
+            narrowing = np.dtype(target.dtype).itemsize < np.dtype(array.dtype).itemsize
             array = array.astype(target.dtype)
+            if narrowing:  # float32 -> bfloat16/float16: a finite value beyond the range becomes inf
+                check_finite(array, f"tensor {hf_name!r}", _file_of(reader, hf_name, source),
+                             cast=str(target.dtype))
         out[ours] = array
     missing = sorted(set(targets) - set(source_of))
     errors.extend(f"missing tensor for parameter {name!r}" for name in missing)
@@ -226,7 +260,10 @@ def export_tensors(values: Mapping[str, Array], rules: Sequence[Rule], *, source
         if hf_name in out:
             errors.append(f"HF tensor {hf_name!r} is produced twice")
             continue
-        out[hf_name] = np.ascontiguousarray(rule.transform.to_hf(np.asarray(array)))
+        array = np.asarray(array)
+        if _is_float(array.dtype):
+            check_finite(array, f"parameter {ours!r}", source)
+        out[hf_name] = np.ascontiguousarray(rule.transform.to_hf(array))
     if errors:
         raise MappingError(f"{source}: {len(errors)} export problem(s):\n  " + "\n  ".join(errors[:30]))
     return out

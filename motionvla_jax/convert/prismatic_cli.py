@@ -14,6 +14,8 @@ import sys
 import time
 from pathlib import Path
 
+from motionvla_jax import flags
+
 HEADS_HELP = "attention heads where the run config names no known backbone (tensors do not hold them)"
 
 
@@ -27,7 +29,8 @@ def register(commands) -> None:
     pri.add_argument("--dino-dir", default=None, help="HF DINOv2-reg4 directory for a checkpoint without towers")
     pri.add_argument("--siglip-dir", default=None, help="HF SigLIP directory for a checkpoint without towers")
     pri.add_argument("--llm-dir", default=None, help="HF Qwen2.5 directory for an align checkpoint (projector only)")
-    pri.add_argument("--image-size", type=int, default=None, help="input size when the towers come from HF dirs")
+    pri.add_argument("--image-size", type=flags.positive_int, default=None,
+                     help="input size when the towers come from HF dirs")
     pri.add_argument("--stage", default="action_only", choices=("pretrain", "finetune", "action_only"),
                      help="prompt layout the model answers (MiniVLA/OpenVLA: action_only, no motion turn)")
     pri.set_defaults(func=import_prismatic)

@@ -171,14 +171,17 @@ def import_hf(hf_dir: str | os.PathLike, *, dtype: str = "float32", param_dtype:
     return cfg, fill_state(abstract, stacked_params(values, targets, STACKS))
 
 
-def export_hf(cfg: QwenConfig, state: Any, out_dir: str | os.PathLike, *, max_shard_bytes: int | None = None) -> list[str]:
-    """Write ``state`` as an HF ``Qwen2ForCausalLM`` checkpoint (safetensors + config.json)."""
+def export_hf(cfg: QwenConfig, state: Any, out_dir: str | os.PathLike, *, max_shard_bytes: int | None = None,
+              source: str = "Qwen2 state") -> list[str]:
+    """Write ``state`` as an HF ``Qwen2ForCausalLM`` checkpoint (safetensors + config.json); ``source`` (the
+    checkpoint it came from) names where a NaN/inf parameter was found."""
+    from motionvla_jax import atomic
+
     out_dir = os.fspath(out_dir)
     values = {name: np.asarray(v) for name, v in flat_params(state).items()}
-    tensors = export_tensors(layer_params(values, STACKS), weight_rules(cfg), source="Qwen2 state")
+    tensors = export_tensors(layer_params(values, STACKS), weight_rules(cfg), source=source)
     files = write_safetensors(tensors, out_dir, max_shard_bytes=max_shard_bytes)
-    with open(os.path.join(out_dir, "config.json"), "w") as fh:
-        json.dump(config_to_hf(cfg), fh, indent=2)
+    atomic.write_text(os.path.join(out_dir, "config.json"), json.dumps(config_to_hf(cfg), indent=2))
     return files + ["config.json"]
 
 

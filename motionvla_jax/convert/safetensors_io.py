@@ -149,6 +149,8 @@ def write_safetensors(
     """
     from safetensors.numpy import save_file
 
+    if max_shard_bytes is not None and not max_shard_bytes > 0:  # 0 or -1 would write one file per tensor
+        raise ValueError(f"write_safetensors: max_shard_bytes must be > 0 or None, got {max_shard_bytes}")
     out_dir = os.fspath(atomic.ensure_dir(out_dir))
     # Readers prefer an index over model.safetensors: a leftover checkpoint here would be read instead of this one.
     stale = sorted(f for f in os.listdir(out_dir) if f.endswith((".safetensors", ".safetensors.index.json")))

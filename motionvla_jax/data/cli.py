@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import importlib.util
 
+from motionvla_jax import flags
+
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser("data", help="read, convert and summarize RLDS datasets")
@@ -27,11 +29,11 @@ def register(subparsers) -> None:
 
     fixture = commands.add_parser("fixture", help="write a tiny dataset in NAME's real raw schema (for demos, tests)")
     _dataset_arguments(fixture, version=False)
-    fixture.add_argument("--episodes", type=int, default=3, help="episodes in the first split (default 3)")
+    fixture.add_argument("--episodes", type=flags.positive_int, default=3, help="episodes in the first split (default 3)")
     fixture.add_argument("--format", choices=("array_record", "tfrecord"), default="array_record",
                          help="file format: array_record (random access, default) or tfrecord (as the OXE "
                               "releases ship)")
-    fixture.add_argument("--seed", type=int, default=0, help="random seed of the generated episodes (default 0)")
+    fixture.add_argument("--seed", type=flags.seed, default=0, help="random seed of the generated episodes (default 0)")
     fixture.set_defaults(func=run_fixture)
 
     if importlib.util.find_spec("motionvla_jax.data.inspect_cli") is not None:

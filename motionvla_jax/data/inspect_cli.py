@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 
+from motionvla_jax import flags
+
 TARGET_OPEN, TARGET_CLOSE = "[[", "]]"
 
 
@@ -18,12 +20,12 @@ def register_inspect(subparsers) -> None:
     parser.add_argument("--stage", default="finetune", choices=("pretrain", "finetune", "action_only"),
                         help="training stage whose prompt is built: pretrain (motion only), finetune (motion then "
                              "action, default) or action_only")
-    parser.add_argument("-n", "--num-samples", type=int, default=3, help="how many samples to show (default 3)")
+    parser.add_argument("-n", "--num-samples", type=flags.positive_int, default=3, help="how many samples to show (default 3)")
     parser.add_argument("--out-dir", default="inspect_out", help="where the images are written (default ./inspect_out)")
     parser.add_argument("--split", default="train", help="dataset split to read (default train)")
-    parser.add_argument("--seq-len", type=int, default=128,
+    parser.add_argument("--seq-len", type=flags.positive_int, default=128,
                         help="token sequence length; a prompt longer than this is skipped (default 128)")
-    parser.add_argument("--seed", type=int, default=0, help="shuffle and augmentation seed (default 0)")
+    parser.add_argument("--seed", type=flags.seed, default=0, help="shuffle and augmentation seed (default 0)")
     parser.add_argument("--no-augment", action="store_true", help="evaluation images (plain resize)")
     parser.add_argument("--no-shuffle", action="store_true", help="episodes and steps in order")
     parser.add_argument("--statistics", help="dataset_statistics.json (default: computed once and cached)")

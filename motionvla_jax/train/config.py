@@ -264,6 +264,24 @@ class LoraConfig:
         return {k: v for k, v in dims.items() if k.split(".")[0] in chosen}
 
 
+def _refuse_non_finite(value: Any, path: str) -> None:
+    """Every float anywhere in a config (dataclass fields, tuples, pairs; ``path`` is the dotted field) is finite:
+    ``inf`` passes the range checks written as ``x > 0`` (a learning rate, a clip norm, a mixture weight, a
+    threshold) and a run would train on NaN. No float of a training run means anything as inf or NaN."""
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            _fail(path, f"must be a finite number, got {value}")
+    elif dataclasses.is_dataclass(value) and not isinstance(value, type):
+        for field in dataclasses.fields(value):
+            _refuse_non_finite(getattr(value, field.name), f"{path}.{field.name}" if path else field.name)
+    elif isinstance(value, (tuple, list)):
+        for i, item in enumerate(value):
+            _refuse_non_finite(item, f"{path}[{i}]")
+    elif isinstance(value, dict):
+        for key, item in value.items():
+            _refuse_non_finite(item, f"{path}.{key}")
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """A whole training run. ``batch_size`` is global; each process reads ``batch_size / process_count`` rows
@@ -298,6 +316,7 @@ class TrainConfig:
         for field, kind in parts:
             if not isinstance(getattr(self, field), kind):
                 _fail(field, f"must be a {kind.__name__}, got {type(getattr(self, field)).__name__}")
+        _refuse_non_finite(self, "")  # every float of every sub-config (optim.lr inf, data.weights, ...)
         if self.steps < 1:
             _fail("steps", f"must be >= 1, got {self.steps}")
         if self.batch_size < 1:
