@@ -49,10 +49,10 @@ def test_one_reader_equals_numpy_in_memory_rereading_and_refining(keep_limit, ga
     rng = np.random.default_rng(1)
     parts = [_data(rng, int(rng.integers(1, 60))) for _ in range(25)]
     read = _reader(parts)
-    out, episodes = S.sharded_summaries(read, ("action",), gather=S.single_process, keep_limit=keep_limit,
+    out, episodes, rows = S.sharded_summaries(read, ("action",), gather=S.single_process, keep_limit=keep_limit,
                                         gather_limit=gather_limit)
     whole = np.concatenate(parts)
-    assert episodes == 25
+    assert episodes == 25 and rows == {"action": len(np.concatenate(parts))}
     for q, key in ((0.01, "q01"), (0.99, "q99")):
         assert out["action"][key] == np.quantile(whole, q, axis=0).tolist()
     assert out["action"]["min"] == whole.min(0).tolist() and out["action"]["max"] == whole.max(0).tolist()
@@ -94,7 +94,7 @@ def test_threads_as_readers_merge_to_numpy():
     for t in threads:
         t.join()
     whole = np.concatenate(parts)
-    for out, episodes in results:
+    for out, episodes, _ in results:
         assert episodes == 13 and set(out) == {"action"}
         assert out["action"]["q01"] == np.quantile(whole, 0.01, axis=0).tolist()
         assert out["action"]["q99"] == np.quantile(whole, 0.99, axis=0).tolist()

@@ -68,10 +68,19 @@ def run_stats(args: argparse.Namespace) -> int:
     import json
     import sys
 
-    from motionvla_jax.data.stats import dataset_statistics, save_dataset_statistics
+    import os
 
+    from motionvla_jax.data.stats import dataset_statistics, save_dataset_statistics
+    from motionvla_jax.parallel import distributed
+
+    # Under a multi-host launch every process reads its own episodes (data.stats_sharded); process 0 reports.
+    process = 0
+    if distributed.process_group_from_env() is not None or int(os.environ.get("SLURM_NTASKS", "1") or 1) > 1:
+        process, _ = distributed.initialize(auto_detect=True)
     entry = dataset_statistics(args.name, args.data_dir, split=args.split, version=args.version,
                                use_cache=not args.no_cache, skip_bad_episodes=args.skip_bad_episodes)
+    if process:
+        return 0
     if args.out:
         print(f"wrote {save_dataset_statistics({args.name: entry}, args.out)}")
     else:

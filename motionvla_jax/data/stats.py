@@ -100,30 +100,37 @@ def dataset_statistics(name: str, data_dir: str | os.PathLike, *, split: str = "
             print(f"stats {name}: cached {target}", file=stream)
             warn_narrow_dimensions(name, cached, stream)
             return cached
-    progress = make_progress(len(source), f"stats {name}", every_s=progress_every_s, stream=stream, unit="episode")
+    # Each process of a multi-host job reads its own episodes; data.stats_sharded merges them exactly.
+    from motionvla_jax.data import stats_sharded
+
+    process, processes = stats_sharded.process_shard()
+    mine = stats_sharded.shard_indices(len(source), process, processes)
     skipped = 0
 
-    def episodes():
+    def episodes(pass_number: int):
         nonlocal skipped
-        for i in range(len(source)):
-            try:
-                episode = source[i]
-            except DataError as err:
-                if not skip_bad_episodes:
-                    raise
-                skipped += 1
-                print(f"stats {name}: skipping: {err}", file=stream)
-                continue
-            finally:
-                progress.update()
-            yield episode.actions, episode.states, episode.proprio
+        label = f"stats {name}" + (f" (pass {pass_number})" if pass_number > 1 else "")
+        with make_progress(len(mine), label, every_s=progress_every_s, stream=stream, unit="episode") as bar:
+            for i in mine:
+                try:
+                    episode = source[i]
+                except DataError as err:
+                    if not skip_bad_episodes:
+                        raise
+                    if pass_number == 1:
+                        skipped += 1
+                        print(f"stats {name}: skipping: {err}", file=stream)
+                    continue
+                finally:
+                    bar.update()
+                yield {"action": episode.actions, "proprio": episode.states, "state": episode.proprio}
 
-    with progress:
-        entry = compute_statistics(episodes())
-    entry["num_skipped_episodes"] = skipped
+    entry = stats_sharded.statistics_entry(episodes, ACTION_NORMALIZATION_MASK)
+    entry["num_skipped_episodes"] = stats_sharded.total(skipped)
     warn_narrow_dimensions(name, entry, stream)
     try:
-        atomic.write_text(target, json.dumps(entry, indent=2))  # a concurrent reader never sees half a file
+        if process == 0:  # one writer for the job
+            atomic.write_text(target, json.dumps(entry, indent=2))  # a concurrent reader never sees half a file
     except OSError as err:  # the cache only saves time: an unwritable one is said, not fatal
         print(f"stats {name}: cache not written ({err})", file=stream)
     return entry

@@ -94,9 +94,9 @@ class _Field:
 
 def sharded_summaries(read: Callable[[int], Iterable[Episode]], names: tuple[str, ...], *, gather: Gather | None = None,
                       quantiles: tuple[float, ...] = QUANTILES, keep_limit: int = KEEP_LIMIT,
-                      gather_limit: int = GATHER_LIMIT) -> tuple[dict[str, dict], int]:
+                      gather_limit: int = GATHER_LIMIT) -> tuple[dict[str, dict], int, dict[str, int]]:
     """Per field, ``summarize``'s dict (mean, std, max, min and the quantiles as ``q01``/``q99``) over the episodes
-    of every process, and the number of episodes read by all.
+    of every process, the number of episodes read by all and each field's number of values (rows).
 
     ``read(pass_number)`` yields this process's episodes as ``{field: [T, D] values or None}`` over the fields
     ``names`` (called again for a
@@ -163,7 +163,7 @@ def sharded_summaries(read: Callable[[int], Iterable[Episode]], names: tuple[str
             entry[f"q{round(q * 100):02d}"] = [
                 Q.interpolate(found[name, d, lower], found[name, d, upper], weight) for d in range(fields[name].dims)]
         out[name] = entry
-    return out, episodes
+    return out, episodes, {name: merged[name][0].count for name in names}
 
 
 def _select(targets, histograms, names, fields, read, gather, gather_limit) -> dict[tuple[str, int, int], float]:
@@ -224,3 +224,36 @@ def _gather_moments(gather: Gather, moments: Q.Moments):
         row = row[0]
         yield (int(row[0]), row[1:1 + dims], row[1 + dims:1 + 2 * dims], row[1 + 2 * dims:1 + 3 * dims],
                row[1 + 3 * dims:])
+
+
+def process_shard() -> tuple[int, int]:
+    """(process index, process count) of the job this process has joined (jax imported only where it already is)."""
+    jax = sys.modules.get("jax")
+    return (jax.process_index(), jax.process_count()) if jax is not None else (0, 1)
+
+
+def total(count: int, gather: Gather | None = None) -> int:
+    """``count`` summed over the processes (e.g. skipped episodes)."""
+    return int(_sum(gather or default_gather(), np.asarray([count], np.int64))[0])
+
+
+def statistics_entry(read: Callable[[int], Iterable[Episode]], mask: tuple[bool, ...], *,
+                     gather: Gather | None = None, **limits) -> dict:
+    """One dataset's entry in OpenVLA's shape (``action`` with ``mask``, ``proprio``, ``state`` where episodes have
+    proprio vectors, transition and trajectory counts) from episodes ``{"action", "proprio", "state"}`` read by
+    every process of the job; equal to ``data.stats.compute_statistics`` over all of them at once."""
+    summaries, episodes, rows = sharded_summaries(read, ("action", "proprio", "state"), gather=gather, **limits)
+    if "action" not in summaries:
+        raise ValueError("no episodes to compute statistics from")
+    action = summaries["action"]
+    if len(mask) != len(action["q01"]):
+        raise ValueError(f"mask has {len(mask)} entries for {len(action['q01'])} action dims")
+    dims = len(action["q01"])
+    # Datasets without an EEF state get zero proprio statistics, as OpenVLA stores them.
+    zeros = {key: [0.0] * dims for key in ("mean", "std", "max", "min", "q01", "q99")}
+    entry = {"action": {**action, "mask": list(mask)}, "proprio": summaries.get("proprio", zeros),
+             "num_transitions": rows["action"], "num_trajectories": episodes}
+    if "state" in summaries:
+        entry["state"] = summaries["state"]
+    return entry
+
