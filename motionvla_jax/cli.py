@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import os
 import sys
 import warnings
@@ -30,9 +31,62 @@ GROUPS = {
 }
 
 
+class _UsageError(Exception):
+    """A usage error found by one of the parsers (``parser``), handed up to the top-level ``parse_args``."""
+
+    def __init__(self, parser: argparse.ArgumentParser, message: str):
+        super().__init__(message)
+        self.parser, self.message = parser, message
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, with every usage error in one line (no usage block) and a mistyped flag named with its nearest
+    known one (``unknown flag --stpes; did you mean --steps?``, instead of ``unrecognized arguments: --stpes 4``),
+    also where argparse would first complain of the required flag it stands for. Subcommand parsers are made of the
+    same class."""
+
+    def parse_args(self, args=None, namespace=None):
+        from motionvla_jax.cli_errors import unknown_flag_line
+
+        args = sys.argv[1:] if args is None else list(args)
+        try:
+            namespace, extras = self.parse_known_args(args, namespace)
+        except _UsageError as err:
+            parser, line = err.parser, err.message
+            known = _flags([parser])
+            mistyped = [a for a in args if a.startswith("--") and not any(k.startswith(a.split("=", 1)[0])
+                                                                        for k in known)]
+            if mistyped:
+                line = f"{unknown_flag_line(mistyped, known)} {line[:1].upper()}{line[1:]}"
+        else:
+            if not extras:
+                return namespace
+            chain = _chosen_parsers(self, namespace)
+            parser, line = chain[-1], unknown_flag_line(extras, _flags(chain))
+        parser.exit(2, f"{parser.prog}: error: {line} ({parser.prog} --help lists the flags)\n")
+
+    def error(self, message: str):
+        raise _UsageError(self, message)
+
+
+def _flags(parsers) -> list[str]:
+    return [s for p in parsers for a in p._actions for s in a.option_strings]
+
+
+def _chosen_parsers(parser: argparse.ArgumentParser, namespace) -> list[argparse.ArgumentParser]:
+    """``parser`` and the subcommand parsers the parsed ``namespace`` went through (motionvla -> demo)."""
+    chain = [parser]
+    while True:
+        subs = next((a for a in chain[-1]._actions if isinstance(a, argparse._SubParsersAction)), None)
+        chosen = getattr(namespace, subs.dest, None) if subs is not None else None
+        if subs is None or chosen not in subs.choices:
+            return chain
+        chain.append(subs.choices[chosen])
+
+
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """The parser for all groups, or for ``only`` (the group named on the command line)."""
-    parser = argparse.ArgumentParser(prog="motionvla", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="motionvla", description=__doc__.splitlines()[0])
     groups = parser.add_subparsers(dest="group", required=True, metavar="{" + ",".join(GROUPS) + "}")
     for name, module in GROUPS.items():
         if only is None or name == only:
@@ -82,7 +136,37 @@ def _one_line_warnings(prefix: str):
     return show
 
 
+# Library chatter a user cannot act on, silenced before a command imports the library; their warnings stay visible.
+_QUIET_ENV = {"TRANSFORMERS_NO_ADVISORY_WARNINGS": "1"}  # "PyTorch was not found ...": only tokenizers are used
+_QUIET_LOGGERS = ("absl", "orbax", "jax._src.xla_bridge", "grain")  # INFO lines (orbax's, "Unable to initialize
+# backend 'tpu'", grain's setup): WARNING and above pass
+_EXPECTED_WARNINGS = (  # orbax's remarks on the read-only managers that load a checkpoint for inference
+    "Given directory is read only", "CheckpointManagerOptions.read_only=True")
+
+
+class _DropExpected(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith(_EXPECTED_WARNINGS)
+
+
+def quiet_libraries() -> None:
+    """What ``main`` does first (idempotent): the environment switches and logger levels above."""
+    for key, value in _QUIET_ENV.items():
+        os.environ.setdefault(key, value)
+    try:  # absl's logger must be absl's own class: import it before setting its level
+        import absl.logging  # noqa: F401
+    except ImportError:
+        pass
+    for name in _QUIET_LOGGERS:
+        logger = logging.getLogger(name)
+        if logger.level == logging.NOTSET:  # a level someone chose stays
+            logger.setLevel(logging.WARNING)
+        if not any(isinstance(f, _DropExpected) for f in logger.filters):
+            logger.addFilter(_DropExpected())
+
+
 def main(argv: list[str] | None = None) -> int:
+    quiet_libraries()
     argv = sys.argv[1:] if argv is None else list(argv)
     only = argv[0] if argv and argv[0] in GROUPS else None
     parser = build_parser(only)

@@ -9,6 +9,11 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 os.environ.setdefault("MPLBACKEND", "Agg")
+# MuJoCo (Meta-World, LIBERO, robosuite) renders offscreen through EGL, as .ci/run sets it; read when mujoco is
+# first imported, so set here, before any test module imports it (the README's test command sets nothing).
+os.environ.setdefault("MUJOCO_GL", "egl")
+if os.environ["MUJOCO_GL"] == "egl":
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 # CI runs each property test on the same examples every time (a failure there reproduces locally with
 # HYPOTHESIS_PROFILE=ci); local runs keep exploring new random examples.

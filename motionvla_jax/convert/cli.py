@@ -50,6 +50,12 @@ def register(subparsers) -> None:
 
     prismatic_cli.register(commands)  # import-prismatic / import-openvla, export-prismatic
 
+    tiny = commands.add_parser("tiny-hf", help="write a tiny random Qwen2 checkpoint in the HF layout (config.json + "
+                                               "model.safetensors) to try import-hf/verify/export-hf on")
+    tiny.add_argument("out", help="output directory (created; must not hold a checkpoint yet)")
+    tiny.add_argument("--seed", type=int, default=0, help="random init seed (default 0)")
+    tiny.set_defaults(func=_tiny_hf)
+
     exp = commands.add_parser("export-hf", help="our qwen2 checkpoint (import-hf output) -> HF safetensors")
     exp.add_argument("ckpt_dir", help="directory written by import-hf")
     exp.add_argument("--out", required=True, help="output directory for config.json + safetensors")
@@ -92,7 +98,30 @@ def _import_hf(args: argparse.Namespace) -> int:
     return 0
 
 
+# A Qwen2 small enough to write, import and verify in seconds (2 layers, 64 wide, GQA, a 512-token vocabulary).
+TINY_QWEN2 = dict(hidden=64, layers=2, heads=4, kv_heads=2, head_dim=16, mlp=128, vocab=512)
+
+
+def _tiny_hf(args: argparse.Namespace) -> int:
+    from flax import nnx
+
+    from motionvla_jax.convert.qwen2 import export_hf
+    from motionvla_jax.models.qwen2 import Qwen2, QwenConfig
+
+    if os.path.exists(os.path.join(args.out, "config.json")):
+        raise ValueError(f"{args.out}: already holds a checkpoint (config.json); name a new directory")
+    cfg = QwenConfig(**TINY_QWEN2)
+    files = export_hf(cfg, nnx.state(Qwen2(cfg, rngs=nnx.Rngs(args.seed)), nnx.Param), args.out)
+    print(json.dumps({"out": os.path.abspath(args.out), "files": files}))
+    return 0
+
+
 def _verify(args: argparse.Namespace) -> int:
+    try:  # the reference forward pass is transformers' PyTorch model
+        import torch  # noqa: F401
+    except ImportError:
+        raise ValueError(f"{args.hf_dir}: convert verify compares against transformers' PyTorch model and needs "
+                         "PyTorch: pip install -e \".[torch]\" (the test install has it)") from None
     from motionvla_jax.convert import prismatic_cli
 
     if prismatic_cli.is_prismatic(args.hf_dir):

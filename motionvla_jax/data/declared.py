@@ -190,7 +190,7 @@ def _gripper(problems: list[str], where: str, block: Any) -> GripperRule | None:
 
 
 _TOP_KEYS = {"name", "format", "versions", "fps", "image_key", "instruction_key", "action", "state",
-             "motion_signal", "notes", "wrist_image_key", "proprio_key"}
+             "motion_signal", "notes", "wrist_image_key", "proprio_key", "unused_action_dims"}
 
 
 def parse(declaration: Mapping[str, Any], file: str | os.PathLike, *, expected_name: str | None = None):
@@ -251,6 +251,7 @@ def parse(declaration: Mapping[str, Any], file: str | os.PathLike, *, expected_n
         problems.append(f"{f}: motion_signal: 'states' or 'actions', got {signal!r}")
     elif signal == "states" and declaration.get("state") is None:
         problems.append(f"{f}: motion_signal: 'states' needs a 'state' (the end-effector path to label)")
+    unused = _unused_dims(problems, f, declaration.get("unused_action_dims", []), action)
     if problems:
         raise DeclarationError(problems)
     text = json.dumps(declaration, sort_keys=True)
@@ -264,7 +265,21 @@ def parse(declaration: Mapping[str, Any], file: str | os.PathLike, *, expected_n
                        standardize_fn=DeclaredStandardize(action, encoding, gripper, state),
                        action_encoding=f"EEF_{encoding.upper()}", notes=str(declaration.get("notes", "declared")),
                        motion_signal=signal, source_format=source_format, declaration=f, fingerprint=text,
-                       check_features=check, **optional_keys)
+                       check_features=check, unused_action_dims=unused, **optional_keys)
+
+
+def _unused_dims(problems: list[str], f: str, names: Any, action: PoseLayout | None) -> tuple[int, ...]:
+    """``unused_action_dims`` (standardized names such as ``["dz"]``) as indices; ``action.rotation: "none"``
+    adds droll, dpitch and dyaw (zeros by construction)."""
+    known = ACTION_DIMENSIONS[:6]  # the gripper is never normalized
+    if not isinstance(names, list) or not all(isinstance(n, str) and n in known for n in names):
+        problems.append(f"{f}: unused_action_dims: a list of the standardized action dimensions the robot never "
+                        f"commands, from {', '.join(known)}; got {names!r}")
+        return ()
+    unused = {known.index(n) for n in names}
+    if action is not None and action.rotation == "none":
+        unused |= {3, 4, 5}
+    return tuple(sorted(unused))
 
 
 def load(path: str | os.PathLike, *, expected_name: str | None = None):

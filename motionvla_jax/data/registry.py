@@ -98,10 +98,13 @@ def standardize_bridge_orig(steps: StepTable) -> Standardized:
 
 
 def _spec(name, version, fps, image_key, instruction_key, fn, notes="", motion_signal="states", *, wrist=None,
-          proprio=None):
+          proprio=None, unused=()):
     return DatasetSpec(name=name, versions=(version,), fps=fps, image_key=image_key, instruction_key=instruction_key,
                        standardize_fn=fn, notes=notes, motion_signal=motion_signal, wrist_image_key=wrist,
-                       proprio_key=proprio)
+                       proprio_key=proprio, unused_action_dims=tuple(unused))
+
+
+NO_ROTATION = (3, 4, 5)  # droll, dpitch, dyaw: unused by an arm that only commands xyz and the gripper
 
 
 _OXE_INSTRUCTION = "observation/natural_language_instruction"
@@ -111,7 +114,7 @@ _SPECS = [
           wrist="observation/wrist_image", proprio="observation/state"),
     _spec("jaco_play", "0.1.0", 10, "observation/image", _OXE_INSTRUCTION, standardize_jaco_play,
           "no rotation action (zeros); relative gripper -> absolute", wrist="observation/image_wrist",
-          proprio="observation/end_effector_cartesian_pos"),
+          proprio="observation/end_effector_cartesian_pos", unused=NO_ROTATION),
     _spec("taco_play", "0.1.0", 15, "observation/rgb_static", _OXE_INSTRUCTION, standardize_taco_play,
           "rel_actions_world; gripper clip to [0, 1]", wrist="observation/rgb_gripper", proprio="observation/robot_obs"),
     _spec("viola", "0.1.0", 20, "observation/agentview_rgb", _OXE_INSTRUCTION, standardize_viola,
@@ -149,7 +152,7 @@ def standardize_metaworld(steps: StepTable) -> Standardized:
 
 _REGISTRY["metaworld_v3"] = _spec("metaworld_v3", "1.0.0", 10, "observation/image", "language_instruction",
                                   standardize_metaworld, "Meta-World scripted experts, 80 Hz physics at 10 Hz",
-                                  proprio="observation/state")
+                                  proprio="observation/state", unused=NO_ROTATION)
 
 
 def names() -> tuple[str, ...]:

@@ -5,12 +5,19 @@ non-finite or overflowing actions, missing instructions: the whole episode leave
 is loaded in a worker (undecodable images, prompts longer than the sequence, episodes the motion labeler rejects).
 Workers cannot share a counter with the main process, so a worker reports its skips as a dense int array
 ``[num_datasets, len(REASONS)]`` riding along with the next good record; ``SkipCounter.add_dense`` folds it in.
+
+An iterator that is never closed is collected late, often only while the interpreter tears itself down, when the
+modules' globals (``time``, ``logging``) are already gone. So the counts not yet logged are logged by an ``atexit``
+hook, which runs before the teardown, and ``log()`` does nothing once the interpreter is finalizing.
 """
 
 from __future__ import annotations
 
+import atexit
 import logging
+import sys
 import time
+import weakref
 from collections.abc import Iterable, Mapping, Sequence
 
 import numpy as np
@@ -35,6 +42,9 @@ REASONS = (
 REASON_INDEX = {reason: i for i, reason in enumerate(REASONS)}
 
 logger = logging.getLogger(__name__)
+
+# Counters alive now; the ones with counts not yet logged are logged at exit (see the module docstring).
+_LIVE: weakref.WeakSet[SkipCounter] = weakref.WeakSet()
 
 
 class PromptTooLongError(errors.DataError):
@@ -72,6 +82,8 @@ class SkipCounter:
         self.log_every_s = float(log_every_s)
         self._counts: dict[tuple[str, str], int] = {}
         self._last_log = time.monotonic()
+        self._logged_total = 0  # total() at the last log: the exit hook logs only what no log has said yet
+        _LIVE.add(self)
 
     def add(self, dataset: str, reason: str, count: int = 1) -> None:
         if reason not in REASON_INDEX:
@@ -111,6 +123,7 @@ class SkipCounter:
         for key, count in state.items():
             dataset, _, reason = key.rpartition("/")
             self.add(dataset, reason, count)
+        self._logged_total = self.total()  # restored counts were logged by the run that made them
 
     def summary(self) -> str:
         if not self._counts:
@@ -122,9 +135,21 @@ class SkipCounter:
         if time.monotonic() - self._last_log >= self.log_every_s:
             self.log()
 
-    def log(self) -> None:
-        self._last_log = time.monotonic()
+    def log(self, *, _finalizing=sys.is_finalizing, _monotonic=time.monotonic) -> None:
+        # Bound as defaults: during the interpreter's teardown the module globals may already be None.
+        if _finalizing():
+            return
+        self._last_log = _monotonic()
+        self._logged_total = self.total()
         (logger.warning if self._counts else logger.info)("data pipeline: %s", self.summary())
+
+
+@atexit.register
+def _log_unlogged_counts() -> None:
+    """At exit, before the teardown: the skips of counters whose last counts no log has reported yet."""
+    for counter in list(_LIVE):
+        if counter.total() != counter._logged_total:
+            counter.log()
 
 
 def dense_counts(pairs: Iterable[tuple[int, str]], num_datasets: int) -> np.ndarray:

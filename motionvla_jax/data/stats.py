@@ -98,7 +98,7 @@ def dataset_statistics(name: str, data_dir: str | os.PathLike, *, split: str = "
         # A cache written by a skipping run must not hide bad episodes from a strict one: recompute (and raise).
         if cached is not None and (skip_bad_episodes or not cached.get("num_skipped_episodes")):
             print(f"stats {name}: cached {target}", file=stream)
-            warn_narrow_dimensions(name, cached, stream)
+            warn_narrow_dimensions(name, cached, stream, unused=source.spec.unused_action_dims, key=target)
             return cached
     # Each process of a multi-host job reads its own episodes; data.stats_sharded merges them exactly.
     from motionvla_jax.data import stats_sharded
@@ -127,7 +127,7 @@ def dataset_statistics(name: str, data_dir: str | os.PathLike, *, split: str = "
 
     entry = stats_sharded.statistics_entry(episodes, ACTION_NORMALIZATION_MASK)
     entry["num_skipped_episodes"] = stats_sharded.total(skipped)
-    warn_narrow_dimensions(name, entry, stream)
+    warn_narrow_dimensions(name, entry, stream, unused=source.spec.unused_action_dims, key=target)
     try:
         if process == 0:  # one writer for the job
             atomic.write_text(target, json.dumps(entry, indent=2))  # a concurrent reader never sees half a file
@@ -136,16 +136,38 @@ def dataset_statistics(name: str, data_dir: str | os.PathLike, *, split: str = "
     return entry
 
 
-def narrow_dimensions(entry: dict, *, atol: float = 1e-6, rtol: float = 1e-3) -> list[str]:
+def narrow_dimensions(entry: dict, *, unused: tuple[int, ...] = (), atol: float = 1e-6,
+                      rtol: float = 1e-3) -> list[str]:
     """Normalized action dimensions whose q01 ~= q99: ``2 (a - q01) / (q99 - q01) - 1`` blows tiny noise up to
-    full-scale values there (a known cause of diverging losses). One line per dimension, naming it."""
+    full-scale values there (a known cause of diverging losses). All of them in one line naming each.
+
+    ``unused`` dimensions (the spec's ``unused_action_dims``: no rotation on an xyz-only arm) are expected to be
+    constant and left out; one that varies after all gets a line of its own (the declaration is then wrong)."""
     action = entry["action"]
+    narrow, varying = [], []
+    for d, (lo, hi, low, high, used) in enumerate(zip(action["q01"], action["q99"], action["min"], action["max"],
+                                                      action["mask"])):
+        label = f"{d} ({ACTION_DIMENSIONS[d] if d < len(ACTION_DIMENSIONS) else d})"
+        if d in unused:
+            if low != high:
+                varying.append(f"{label} ({low:.6g} .. {high:.6g})")
+        elif used and abs(hi - lo) <= atol + rtol * max(abs(lo), abs(hi)):
+            narrow.append((label, f"{lo:.6g} .. {hi:.6g}"))
     out = []
-    for d, (lo, hi, used) in enumerate(zip(action["q01"], action["q99"], action["mask"])):
-        if used and abs(hi - lo) <= atol + rtol * max(abs(lo), abs(hi)):
-            label = ACTION_DIMENSIONS[d] if d < len(ACTION_DIMENSIONS) else str(d)
-            out.append(f"action dimension {d} ({label}) has q01 ~= q99 ({lo:.6g} .. {hi:.6g}): normalizing by this "
-                       "range magnifies noise; check the declaration (a constant or missing dimension?)")
+    if len(narrow) == 1:
+        out.append(f"action dimension {narrow[0][0]} has q01 ~= q99 ({narrow[0][1]}): normalizing by this range "
+                   "magnifies noise; check the declaration (a constant or missing dimension? one the robot never "
+                   "commands goes in unused_action_dims)")
+    elif narrow:
+        out.append(f"action dimensions {', '.join(n for n, _ in narrow)} have q01 ~= q99 "
+                   f"({'; '.join(r for _, r in narrow)}): normalizing by these ranges magnifies noise; check the "
+                   "declaration (constant or missing dimensions? ones the robot never commands go in "
+                   "unused_action_dims)")
+    if varying:
+        many = len(varying) > 1
+        out.append(f"action dimension{'s' if many else ''} {', '.join(varying)} {'are' if many else 'is'} declared "
+                   f"unused but {'vary' if many else 'varies'} (min .. max): normalized like the others; check "
+                   "unused_action_dims and action.rotation")
     return out
 
 
@@ -160,11 +182,20 @@ def narrow_state_dimensions(state: dict, *, atol: float = 1e-6, rtol: float = 1e
     return out
 
 
-def warn_narrow_dimensions(name: str, entry: dict, stream) -> list[str]:
-    """Prints each narrow dimension of ``entry`` as ``stats NAME: warning: ...``; returns the lines."""
-    lines = narrow_dimensions(entry)
+_WARNED: set[tuple[str, str]] = set()  # (statistics file, line) already printed by this process
+
+
+def warn_narrow_dimensions(name: str, entry: dict, stream, *, unused: tuple[int, ...] = (),
+                           key: str | os.PathLike | None = None) -> list[str]:
+    """Prints the narrow-dimension lines of ``entry`` as ``stats NAME: warning: ...``, each once per process for
+    the same statistics ``key`` (several runs of one process, e.g. the experiment's arms, share the data); returns
+    the lines."""
+    lines = narrow_dimensions(entry, unused=unused)
     for line in lines:
-        print(f"stats {name}: warning: {line}", file=stream)
+        if key is None or (os.fspath(key), line) not in _WARNED:
+            print(f"stats {name}: warning: {line}", file=stream)
+        if key is not None:
+            _WARNED.add((os.fspath(key), line))
     return lines
 
 

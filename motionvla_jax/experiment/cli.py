@@ -78,6 +78,12 @@ def config_from_args(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported
+    from motionvla_jax import atomic
+
+    try:
+        atomic.ensure_dir(args.out)
+    except atomic.OutputError as err:  # "--out results.json": a file where the run's directory must go
+        raise ValueError(f"--out must be a directory: {err}") from None
     from motionvla_jax.experiment import metaworld
 
     metaworld.run(config_from_args(args), args.out, progress=not args.no_progress,

@@ -70,7 +70,12 @@ def _train(config, workdir: Path) -> Path:
         if not _same_model(json.loads(saved.read_text()).get("model"), config.model):
             raise ExperimentError(f"{workdir} holds a run of another model (image size, state token or size "
                                   f"changed); use another --out")
-    if not done.is_dir():
+    if done.is_dir():
+        print(f"[train] {workdir.name}: reusing the finished run in {workdir} (step {config.steps})", file=sys.stderr)
+    else:
+        earlier = sorted(int(p.name) for p in checkpoint_dir(workdir).glob("[0-9]*") if p.name.isdigit())
+        if earlier:
+            print(f"[train] {workdir.name}: resuming from its checkpoint at step {earlier[-1]}", file=sys.stderr)
         result = train(config, str(workdir))
         if result.preempted:  # SIGTERM: the checkpoint is saved; the later arms must not start from a half run
             raise ExperimentError(f"{workdir.name}: stopped by SIGTERM at step {result.step} of {config.steps}, "
@@ -160,6 +165,7 @@ def _evaluate_arm(config: ExperimentConfig, layout: Layout, arm: str, reference,
     if path.is_file():
         cached = json.loads(path.read_text())
         if cached.get("step") == policy.step and cached.get("checkpoint") == policy.checkpoint:
+            print(f"[eval] {arm}: reusing {path} (the same checkpoint)", file=sys.stderr)
             return cached
     eval_config = ev.EvalConfig(tasks=config.target_tasks, episodes=config.eval_episodes,
                                 image_size=config.image_size, max_steps=config.eval_max_steps, keep_frames=1)

@@ -52,8 +52,14 @@ def register(subparsers) -> None:
 
 
 def run_generate(args: argparse.Namespace) -> int:
+    from motionvla_jax import atomic
     from motionvla_jax.sim.generate import GenerateConfig, generate
     from motionvla_jax.sim.metaworld_env import CameraConfig
+
+    try:
+        atomic.ensure_dir(args.out)
+    except atomic.OutputError as err:  # the data dir is named, not a file
+        raise ValueError(f"--out must be a directory: {err}") from None
 
     camera = CameraConfig(name=args.camera) if args.camera else CameraConfig()
     config = GenerateConfig(tasks=args.tasks, episodes=args.episodes, out=args.out, image_size=args.image_size,

@@ -162,12 +162,15 @@ def generate(config: GenerateConfig, *, progress: bool = True) -> GenerateResult
     if final.exists():
         if marker.is_file() and json.loads(marker.read_text())["request"] == request and not config.overwrite:
             info = json.loads(marker.read_text())
+            print(f"reusing {final}: generated earlier by the same request ({sum(info['episodes'].values())} "
+                  f"episodes; --overwrite makes it anew)", file=sys.stderr)
             return GenerateResult(final, info["episodes"], info["failures"], info["steps"])
         if not config.overwrite:
             raise mw.SimError(f"{final} already exists (from another request); pass --overwrite to replace it")
     cache = Path(config.out) / ".metaworld_episodes"
     cache.mkdir(parents=True, exist_ok=True)
     kept: list[ExpertEpisode] = []
+    reused = 0  # episodes an earlier (interrupted) run recorded
     counts = {task: 0 for task in config.tasks}
     failures = {task: 0 for task in config.tasks}
     bar = tqdm(total=config.episodes * len(config.tasks), desc="metaworld experts", unit="ep", disable=not progress,
@@ -180,6 +183,7 @@ def generate(config: GenerateConfig, *, progress: bool = True) -> GenerateResult
                 path = cache / _cache_key(config, init)
                 if path.is_file():
                     episode = _load(path, init)
+                    reused += 1
                 else:
                     env = env or mw.MetaWorldEnv(task, image_size=config.image_size, camera=config.camera)
                     episode = expert_episode(env, init, policy)
@@ -200,6 +204,8 @@ def generate(config: GenerateConfig, *, progress: bool = True) -> GenerateResult
             raise mw.SimError(f"{task}: the scripted expert succeeded in only {counts[task]} of "
                               f"{config.episodes * MAX_TRIES_FACTOR} initial states (needed {config.episodes})")
     bar.close()
+    if reused:
+        print(f"reused {reused} expert episodes recorded earlier in {cache}", file=sys.stderr)
     schema = metaworld_schema(config.image_size)
     episodes = [rlds_episode(e, fixtures.encode_jpeg) for e in kept]
     steps = sum(len(e) for e in kept)

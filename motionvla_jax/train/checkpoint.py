@@ -105,6 +105,9 @@ def newest_usable(mgr: ocp.CheckpointManager, step: int | None, attempt):
     steps = sorted(mgr.all_steps(), reverse=True) if step is None else [step]
     if not steps:
         raise CheckpointError(f"{mgr.directory}: no checkpoint to restore")
+    from motionvla_jax.convert import drop_closed_loop_callbacks
+
+    drop_closed_loop_callbacks()  # before the first attempt: a failed one's stray reads come back at once
     errors = []
     for candidate in steps:
         try:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 
 # short flag -> tyro's dotted flag
 SHORTHANDS = {"--data-dir": "--data.data-dir", "--log-every": "--log.every", "--save-every": "--checkpoint.every",
@@ -148,7 +149,10 @@ def reject(event) -> None:
     argument = getattr(event, "argument", None)
     flag = argument.display_name() if argument is not None else None
     if isinstance(event, te.UnrecognizedArgs):
-        line = f"unrecognized argument(s) {' '.join(event.tokens)} (motionvla train NAME --print-config shows the fields)"
+        from motionvla_jax.cli_errors import unknown_flag_line
+
+        line = (unknown_flag_line(event.tokens, _known_flags())
+                + " (motionvla train NAME --print-config shows the fields)")
     elif isinstance(event, te.InstantiationFailure):
         line = f"{flag}: {event.message}" if flag else event.message
     elif isinstance(event, te.InvalidChoice):
@@ -163,6 +167,16 @@ def reject(event) -> None:
     raise _Rejected(line)
 
 
+def _known_flags() -> list[str]:
+    """Every flag of this command, for the "did you mean" of a mistyped one: its own, the short forms and each
+    TrainConfig field's dotted path."""
+    from motionvla_jax.cli_errors import dotted_flags
+    from motionvla_jax.train import presets
+
+    own = [s for a in _own_flags(argparse.ArgumentParser(add_help=False))._actions for s in a.option_strings]
+    return own + list(SHORTHANDS) + dotted_flags(presets.get(presets.names()[0]).to_dict())
+
+
 def run(args: argparse.Namespace) -> int:
     import json
     import logging
@@ -172,6 +186,11 @@ def run(args: argparse.Namespace) -> int:
         from motionvla_jax.train import presets
 
         print("\n".join(presets.names()))
+        # What --data-dir D must hold, per mixture (stderr: the names above stay pipe-able)
+        print("--data-dir D holds the datasets of the preset's mixture (a tiny stand-in of each: motionvla data "
+              "fixture NAME --data-dir D):", file=sys.stderr)
+        for mixture, datasets in presets.MIXTURES.items():
+            print(f"  {mixture}: {' '.join(datasets)}", file=sys.stderr)
         return 0
     if args.name and args.config:
         raise ValueError(f"name a preset ({args.name}) or a run file (--config {args.config}), not both")
