@@ -48,6 +48,10 @@ FIRST_RUN = textwrap.dedent("""
         datasets=("jaco_play",), data_dir=out + "/rlds", stage="finetune", batch_size=2, seq_len=96, augment=False))
     it = iter(pipe)
     next(it)  # left unclosed: collected while the interpreter exits
+    assert cli.main(["data", "fixture", "bridge_orig", "--data-dir", out + "/tf", "--format", "tfrecord"]) == 0
+    from motionvla_jax.data.sources import open_dataset
+    tfrecords = open_dataset("bridge_orig", out + "/tf", "train")
+    tfrecords[0]  # its open shard files are closed when it is collected at exit
     print("first run done")
 """)
 

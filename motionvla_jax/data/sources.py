@@ -103,10 +103,10 @@ class TFRecordShards:
         self._fds = {}
         self._lock = threading.Lock()
 
-    def __del__(self):
+    def __del__(self, _close=os.close):  # bound here: collected at interpreter exit, ``os`` may be gone
         for fd in getattr(self, "_fds", {}).values():
             try:
-                os.close(fd)
+                _close(fd)
             except OSError:
                 pass
 
