@@ -234,7 +234,8 @@ def import_tensors(
                 errors.append(f"tensor {hf_name!r} -> {ours!r}: dtype {array.dtype}, model expects {target.dtype}")
                 continue
             narrowing = np.dtype(target.dtype).itemsize < np.dtype(array.dtype).itemsize
-            array = array.astype(target.dtype)
+            with np.errstate(over="ignore"):  # an overflow is refused just below, naming the tensor
+                array = array.astype(target.dtype)
             if narrowing:  # float32 -> bfloat16/float16: a finite value beyond the range becomes inf
                 check_finite(array, f"tensor {hf_name!r}", _file_of(reader, hf_name, source),
                              cast=str(target.dtype))
