@@ -80,7 +80,7 @@ def test_a_saved_workdir_config_reruns_with_overrides_and_a_bad_file_is_one_line
         (["train", "--config", str(tmp_path / "bad.json"), "--print-config"],
          f"{tmp_path / 'bad.json'}: optim: unknown field(s) ['lrr']"),
         (["train", "--config", str(workdir), "--print-config", "--optim.lr", "-1"], "my-run: optim.lr: must be > 0"),
-        (["train", "--config", str(workdir), "--print-config", "--stpes", "3"], "my-run: unrecognized argument(s) --stpes"),
+        (["train", "--config", str(workdir), "--print-config", "--stpes", "3"], "my-run: unknown flag --stpes; did you mean --steps?"),
         (["train", "tiny-pretrain-oxe7", "--config", str(workdir), "--print-config"], "not both"),
         (["train", "--print-config"], "name a preset"),
     ):
