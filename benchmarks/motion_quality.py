@@ -123,6 +123,10 @@ def physical_ablations(config: AdaptiveConfig) -> dict[str, AdaptiveConfig]:
         "drift window not steady (drift_steady = 0)": replace(config, drift_steady=0.0),
         "drift window not straight (drift_straight = 0)": replace(config, drift_straight=0.0),
         "the action defaults (AdaptiveConfig())": AdaptiveConfig(),
+        "no minimum segment (min_segment_s = 0)": replace(config, min_segment_s=0.0),
+        "longer minimum segment (min_segment_s = 0.3 s)": replace(config, min_segment_s=0.3),
+        "stroke words from the net motion (stroke_words)": replace(config, stroke_words=True),
+        "rotation by this config (rotation_config = None)": replace(config, rotation_config=None),
     }
 
 

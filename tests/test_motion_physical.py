@@ -239,3 +239,58 @@ def test_rotation_config_gives_the_tilt_and_rotate_words():
     assert not np.array_equal(own[:, 3:5], other[:, 3:5])  # the two configs do label rotation differently here
     with pytest.raises(ValueError, match="rotation_config must be None or an AdaptiveConfig"):
         AdaptiveConfig(rotation_config=replace(STATE_CONFIG, rotation_config=AdaptiveConfig()))
+
+
+def _physical_modules():
+    sys.path.insert(0, str(ROOT / "benchmarks" / "motion_physical"))
+    try:
+        import annotate
+        import operators
+    finally:
+        sys.path.pop(0)
+    return annotate, operators
+
+
+def test_annotator_keeps_one_intention_through_a_reversal_and_a_hesitation():
+    """R10: the short return of an overshoot and a 0.3 s hesitation stay inside the stroke; R11: no segment of the
+    truth is shorter than 0.15 s; a long reversal is a segment of its own."""
+    annotate, _ = _physical_modules()
+
+    def texts(steps_m):
+        pos = np.concatenate([np.zeros((1, 3)), np.cumsum(steps_m, axis=0)])
+        return codes_to_texts(annotate.annotate(pos, None, np.ones(len(pos)), FPS))
+
+    step = np.zeros((90, 3))
+    step[10:30, 0] = 0.2 / FPS  # forward 20 cm/s for 1 s
+    step[30:36, 0] = -0.1 / FPS  # back 3 cm in 0.3 s: an overshoot's return
+    overshoot = texts(step)
+    assert overshoot[12:34] == ["move forward"] * 22 and "move backward" not in overshoot
+    step[30:36, 0] = 0.0  # a 0.3 s rest, then forward again
+    step[36:56, 0] = 0.2 / FPS
+    hesitation = texts(step)
+    assert hesitation[12:54] == ["move forward"] * 42
+    step[30:50, 0] = -0.2 / FPS  # a full reversal: its own segment
+    step[50:56, 0] = 0.0
+    assert texts(step)[35:45] == ["move backward"] * 10
+    from motionvla_jax.motion.segments import segment_bounds
+    starts, ends = segment_bounds(annotate.annotate(np.cumsum(np.random.default_rng(0).normal(0, 0.004, (200, 3)),
+                                                              axis=0), None, np.ones(200), FPS))
+    assert (ends - starts).min() >= 3  # 0.15 s at 20 Hz
+
+
+def test_human_operators_are_seeded_and_in_range():
+    _, operators = _physical_modules()
+    home = np.array([0.0, 0.0, 1.0])
+
+    def run(seed):
+        op = operators.BimanualOperator(np.random.default_rng(seed), [home, home + [0, 0.4, 0]])
+        return np.array([op.act([home, home + [0, 0.4, 0]]) for _ in range(400)])
+
+    commands = run(1)
+    assert commands.shape == (400, 14) and np.abs(commands).max() <= 1.0
+    np.testing.assert_array_equal(commands, run(1))
+    human = operators.HumanOperator(np.random.default_rng(2), home)
+    single = np.array([human.act(home) for _ in range(400)])
+    moving = np.linalg.norm(single[:, :3], axis=1) > 0.1
+    assert 0.2 < moving.mean() < 0.9  # strokes and pauses
+    assert np.abs(single[:, 3:6]).max() > 0  # the wrist turns along

@@ -32,6 +32,9 @@ R10 one intention (a segment is a stretch with one intention; human teleop): ins
    0.5 s that reverses the main axis of the stretch before it by less than 40% of that stretch's net motion (the
    return of an overshoot, a correction's wobble) belongs to that stretch and carries its words; a rest shorter than
    0.4 s between two stretches with the same move words (a hesitation inside a stroke) carries those words too.
+R11 boundaries (uncertain by 1-3 steps on teleop): a person draws one boundary where the translation and the rotation
+   change a step or two apart, not a segment of one or two steps: runs of the pose words (move, tilt, rotate) shorter
+   than 0.15 s are merged into their longer neighbour (the gripper words keep R8's span).
 """
 
 from __future__ import annotations
@@ -108,6 +111,9 @@ def annotate(pos: np.ndarray, quat: np.ndarray | None, grip_cmd: np.ndarray, fps
     if n >= 2:
         _annotate_pose(np.asarray(pos, np.float64), quat, fps, codes)
         codes[-1, :5] = codes[-2, :5]  # R9
+        pose = [tuple(int(v) for v in row) for row in codes[:, :5]]
+        for a, b, words in _merge_short([(pose[t], t) for t in range(n)], _steps(0.15, fps), labels_too=True):  # R11
+            codes[a:b, :5] = words
     _annotate_gripper(np.asarray(grip_cmd, np.float64), fps, codes)
     return codes
 
@@ -204,8 +210,9 @@ def _bridge_hesitations(codes: np.ndarray, max_len: int) -> None:
             words[s:e] = words[s - 1]
 
 
-def _merge_short(labels: list[tuple], min_len: int) -> list[tuple[int, int]]:
-    """Runs of equal labels as (start, end), runs shorter than min_len merged into their longer neighbour."""
+def _merge_short(labels: list[tuple], min_len: int, labels_too: bool = False) -> list[tuple]:
+    """Runs of equal labels as (start, end), runs shorter than min_len merged into their longer neighbour (with
+    labels_too: (start, end, label), the label of the run that absorbed the others)."""
     runs = []
     for lab, i in labels:
         if runs and runs[-1][0] == lab:
@@ -232,7 +239,7 @@ def _merge_short(labels: list[tuple], min_len: int) -> list[tuple[int, int]]:
                 merged.append(r)
         runs = merged
         changed = True
-    return [(r[1], r[2]) for r in runs]
+    return [(r[1], r[2], r[0]) if labels_too else (r[1], r[2]) for r in runs]
 
 
 def _annotate_gripper(g, fps, codes) -> None:

@@ -32,12 +32,13 @@ SPACE = {  # field: (low, high, log-scale)
     "tau_s": (0.2, 2.0, False), "move_threshold": (0.02, 0.4, True), "angle_threshold": (0.02, 0.8, True),
     "xyz_base": (0.001, 0.2, True), "angle_base": (0.001, 0.4, True), "beta": (0.0, 1.5, False),
     "axis_share": (0.2, 0.6, False), "smooth_s": (0.0, 0.6, False), "gap_s": (0.0, 0.3, False),
-    "delay_s": (0.0, 0.2, False),
+    "delay_s": (0.0, 0.2, False), "min_segment_s": (0.0, 0.6, False),
 }
 
 
 START = dict(fast_s=0.12, mid_s=0.37, slow_s=0.45, tau_s=0.65, move_threshold=0.155, angle_threshold=0.124,
-             xyz_base=0.02, angle_base=0.02, beta=0.1, axis_share=0.27, smooth_s=0.21, gap_s=0.1, delay_s=0.05)
+             xyz_base=0.02, angle_base=0.02, beta=0.1, axis_share=0.27, smooth_s=0.21, gap_s=0.1, delay_s=0.05,
+             min_segment_s=0.0)
 
 
 def make(values: dict) -> AdaptiveConfig | None:
@@ -123,7 +124,7 @@ def main(argv=None) -> int:
                 vals = values_of(best_cfg)
                 vals[k] = vals[k] * factor if vals[k] else 0.05
                 if factor == 0.0 and k not in ("beta", "gap_s", "delay_s", "smooth_s", "xyz_base", "angle_base",
-                                                "drift_s", "drift_straight", "drift_steady"):
+                                                "drift_s", "drift_straight", "drift_steady", "min_segment_s"):
                     continue
                 cfg = make(vals)
                 if cfg is None:

@@ -373,7 +373,12 @@ def absorb_short_runs(words: np.ndarray, min_run: int) -> None:
     at least min_run before them if that one moves (has a word), else of the nearest such run after them if that
     one moves; otherwise they stay. Runs and their neighbours are those of the input (one pass, no cascade)."""
     total = words.shape[1]
-    starts = np.flatnonzero(np.any(words[:, 1:] != words[:, :-1], axis=0))
+    # Each column's five words {-1, 0, 1} as one balanced-ternary int8 (-121 .. 121): one row to compare.
+    key = words[4] * np.int8(81)
+    for i, weight in ((3, 27), (2, 9), (1, 3)):
+        key += words[i] * np.int8(weight)
+    key += words[0]
+    starts = np.flatnonzero(key[1:] != key[:-1])
     starts += 1
     starts = np.concatenate([[0], starts])
     runs = len(starts)
@@ -382,7 +387,7 @@ def absorb_short_runs(words: np.ndarray, min_run: int) -> None:
     if long.all():
         return
     index = np.arange(runs)
-    moving = np.any(words[:, starts] != 0, axis=0) & long
+    moving = (key[starts] != 0) & long
     before = np.maximum.accumulate(np.where(long, index, -1))  # the nearest long run at or before each run
     after = np.minimum.accumulate(np.where(long, index, runs)[::-1])[::-1]  # at or after
     source = index.copy()
@@ -390,9 +395,12 @@ def absorb_short_runs(words: np.ndarray, min_run: int) -> None:
     source[use] = after[use]
     use = ~long & (before >= 0) & moving[np.maximum(before, 0)]  # the run before wins
     source[use] = before[use]
-    if np.array_equal(source, index):
+    moved = np.flatnonzero(source != index)
+    if not len(moved):
         return
-    words[...] = words[:, np.repeat(starts[source], sizes)]
+    lens = sizes[moved]  # the steps of the runs that change, and the first step of the run each copies
+    dst = np.repeat(starts[moved] - np.concatenate([[0], np.cumsum(lens)[:-1]]), lens) + np.arange(lens.sum())
+    words[:, dst] = words[:, np.repeat(starts[source[moved]], lens)]
 
 
 def name_strokes(words: np.ndarray, u: np.ndarray, share2: np.float32) -> None:

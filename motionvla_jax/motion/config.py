@@ -115,7 +115,7 @@ class AdaptiveConfig:
     drift_share: float = 0.4
     drift_straight: float = 0.75
     drift_steady: float = 0.45
-    min_segment_s: float = 0.0
+    min_segment_s: float = 0.1
     stroke_words: bool = False
     rotation_config: AdaptiveConfig | None = None
 
@@ -175,7 +175,7 @@ class AdaptiveConfig:
 # limit is about 1 cm per 0.2 s) and a rotation axis only at >= 0.2 rad/s (11.5 deg/s; the guide's rotation
 # needs about 5 deg/s held for 8-10 deg), whatever the dataset's range.
 STATE_CONFIG = AdaptiveConfig(slow_s=0.45, move_threshold=0.1, angle_threshold=0.04, smooth_s=0.25, gap_s=0.0,
-                              move_floor=0.06, angle_floor=0.2, drift_s=1.0)
+                              move_floor=0.06, angle_floor=0.2, drift_s=1.0, min_segment_s=0.15)
 
 
 def default_config(signal: str = "actions", *, euler: bool = True) -> AdaptiveConfig:
