@@ -196,6 +196,21 @@ def test_a_cache_with_swapped_bounds_is_recomputed_not_used(ar_root, tmp_path, c
     assert json.loads(out)[NAME] == good
 
 
+def test_a_shard_rewritten_in_place_gets_fresh_statistics_not_the_cached_ones(ar_root, tmp_path, capsys):
+    dataset = _copy(ar_root, tmp_path, "rewritten")
+    code, out, _ = run_cli(capsys, "data", "stats", NAME, "--data-dir", tmp_path / "rewritten")
+    before = json.loads(out)[NAME]
+    other = tmp_path / "other"  # the same count of episodes with other content, under the same metadata
+    fixtures.write_fixture(NAME, other, num_episodes=3, seed=99, num_steps=(5, 6))
+    shard = _train_shards(dataset)[0]
+    shutil.copyfile(_train_shards(other / NAME / VERSION)[0], shard)
+    code, out, err = run_cli(capsys, "data", "stats", NAME, "--data-dir", tmp_path / "rewritten")
+    after = json.loads(out)[NAME]
+    assert code == 0 and "cached" not in err and after["action"]["q99"] != before["action"]["q99"]
+    code, out, err = run_cli(capsys, "data", "stats", NAME, "--data-dir", tmp_path / "rewritten")
+    assert "cached" in err and json.loads(out)[NAME] == after  # unchanged files: the cache serves again
+
+
 # --- checkpoints: NaN weights, damaged params ----------------------------------------------------------------
 
 TINY = dict(hidden=16, layers=1, heads=2, kv_heads=1, head_dim=8, mlp=24, vocab=64)

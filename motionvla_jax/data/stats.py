@@ -67,10 +67,26 @@ def compute_statistics(episodes: Iterable[tuple[np.ndarray, ...]],
 
 
 def statistics_key(dataset_path: Path, spec: registry.DatasetSpec, split: str) -> str:
-    """sha256 of the dataset's info + features, the split and the standardization's source."""
+    """sha256 of the dataset's info + features, its shard files' names, sizes and modification times (RLDS), the
+    split and the standardization's source."""
     files = ("dataset_info.json", "features.json") if spec.source_format == "rlds" else ("meta/info.json",)
-    return cache.key(CACHE_VERSION, split, *((dataset_path / f).read_text() for f in files),
+    shards = shard_signature(dataset_path) if spec.source_format == "rlds" else ""
+    return cache.key(CACHE_VERSION, split, *((dataset_path / f).read_text() for f in files), shards,
                      spec.source_fingerprint())
+
+
+def shard_signature(dataset_path: Path) -> str:
+    """``name size mtime`` of every data file of a tfds directory (not its metadata, caches or temp files): a shard
+    rewritten in place under unchanged metadata gets new statistics and a new index, never the cached ones."""
+    skip = ("dataset_info.json", "features.json")
+    lines = []
+    for entry in sorted(os.scandir(dataset_path), key=lambda e: e.name):
+        if (entry.is_file() and entry.name not in skip and not entry.name.startswith((".", "dataset_statistics_",
+                                                                                       "motionvla_index_"))
+                and ".tmp" not in entry.name):
+            info = entry.stat()
+            lines.append(f"{entry.name} {info.st_size} {info.st_mtime_ns}")
+    return "\n".join(lines)
 
 
 def cache_path(dataset_path: Path, key: str, cache_dir: str | os.PathLike | None = None) -> Path:
