@@ -22,16 +22,65 @@ def test_config_validation_names_the_setting():
         exp.preset("ci").replace(stage2_steps=0)
     with pytest.raises(exp.ExperimentError, match="unknown experiment mode"):
         exp.preset("huge")
-    # every arm gets the same stage-2 budget; motion_pretrain starts from stage 1
+    with pytest.raises(exp.ExperimentError, match="sources"):
+        exp.preset("ci").replace(sources="mixed")
+    with pytest.raises(exp.ExperimentError, match="only arms that speak motion"):
+        exp.preset("ci").replace(skip_motion_eval=("action_only",))
+
+
+# What each arm's stages train on: (stage-1 targets, stage-2 targets); None = no stage 1.
+INTENDED = {"motion_pretrain": ({"motion"}, {"motion", "action"}), "action_pretrain": ({"action"}, {"action"}),
+            "from_scratch": (None, {"motion", "action"}), "action_only": (None, {"action"}),
+            "raw_motion": ({"motion"}, {"motion", "action"}), "motion_drop": ({"motion"}, {"motion", "action"})}
+
+
+def _targets(data_config) -> set[str]:
+    """Which parts of a training sequence are loss targets for this data config's stage (the real prompt code)."""
+    import numpy as np
+
+    from motionvla_jax.tokens import ActionTokenizer, PromptBuilder, load_qwen_tokenizer
+
+    actions = ActionTokenizer()
+    builder = PromptBuilder(load_qwen_tokenizer(data_config.tokenizer_path), data_config.prompt_config, actions)
+    motion_ids = set(builder.tokenizer.encode("move up", add_special_tokens=False))
+    prompt = builder.build("open the drawer", data_config.stage, motion="move up", action_ids=actions.encode(
+        np.zeros(7)))
+    targets = set(prompt.ids[prompt.loss_mask].tolist())
+    return {part for part, present in (("motion", bool(targets & motion_ids)),
+                                       ("action", bool(actions.is_action(np.asarray(sorted(targets))).any())))
+            if present}
+
+
+def test_every_arms_stage_masks_are_the_intended_ones():
+    from pathlib import Path
+
     config = exp.preset("full")
-    plan = exp.stage_plan(config, exp.Layout(__import__("pathlib").Path("/x")))
-    stage2 = {name: cfg for name, cfg, _ in plan if name in config.arms}
-    assert {cfg.steps for cfg in stage2.values()} == {config.stage2_steps}
-    assert stage2["motion_pretrain"].init.checkpoint.endswith("stage1_adaptive")
-    assert stage2["raw_motion"].init.checkpoint.endswith("stage1_fixed")
-    assert stage2["from_scratch"].init.kind == stage2["action_only"].init.kind == "random"
-    assert stage2["action_only"].data.stage == "action_only"
-    assert [cfg.data.motion_method for name, cfg, _ in plan if name == "stage1_fixed"] == ["fixed"]
+    assert set(config.arms) == set(INTENDED) == set(exp.ARMS)
+    layout = exp.Layout(Path("/x"), config.sources)
+    plan = exp.stage_plan(config, layout)
+    runs = {(name, seed): (cfg, start) for name, seed, cfg, start in plan}
+    for arm, (stage1, stage2) in INTENDED.items():
+        for seed in config.seeds_of(arm):
+            cfg, start = runs[arm, seed]
+            assert _targets(cfg.data) == stage2, arm
+            assert cfg.steps == config.stage2_steps and cfg.model == runs["action_only", 0][0].model, arm
+            assert cfg.data.datasets == (exp.DATASET,) and cfg.data.seed == cfg.init.seed == seed
+            if stage1 is None:
+                assert start is None and cfg.init.kind == "random", arm
+                continue
+            assert cfg.init.kind == "checkpoint" and Path(cfg.init.checkpoint) == start, arm
+            first = next(c for (name, s), (c, _) in runs.items() if s == seed and layout.run(name, s) == start)
+            assert _targets(first.data) == stage1 and first.steps == config.stage1_steps, arm
+            # both pretrainings read the same discrepant sources, declared robots, not the targets' dataset
+            assert first.data.datasets == exp.source_datasets(config) and len(first.data.datasets) == 3
+    assert runs["motion_drop", 0][0].data.motion_drop_rate == config.motion_drop_rate > 0
+    assert runs["motion_pretrain", 0][0].data.motion_drop_rate == 0
+    assert [c.data.motion_method for (name, _), (c, _) in runs.items() if name == "stage1_fixed"] == ["fixed"]
+    # 3 seeds of the two pretrainings and w/o motion, one of the others; a stage 1 shared by two arms runs once
+    assert {a: len(config.seeds_of(a)) for a in config.arms} == {
+        "motion_pretrain": 3, "action_pretrain": 3, "action_only": 3, "from_scratch": 1, "raw_motion": 1,
+        "motion_drop": 1}
+    assert len(plan) == len(set(runs)) == 7 + 12
 
 
 def test_command_line_overrides_reach_the_config(capsys):
@@ -57,28 +106,64 @@ def test_command_line_overrides_reach_the_config(capsys):
 
 
 @pytest.mark.slow
-def test_ci_experiment_writes_table_results_and_plots(tmp_path):
+def test_ci_experiment_writes_table_results_and_plots_and_its_seed_loop_resumes(tmp_path, monkeypatch):
+    """The whole ci mode (discrepant sources, four arms, two seeds of w/o motion), killed while training the second
+    seed and rerun: the rerun trains only what was unfinished and reuses every finished seed's run and evaluation."""
     import importlib.util
+    from pathlib import Path
+
+    from motionvla_jax.train import loop
 
     has_client = importlib.util.find_spec("openpi_client") is not None  # CI installs it: the websocket arm too
     config = exp.preset("ci").replace(server_arm="action_only" if has_client else None)
-    results = exp.run(config, tmp_path, progress=False, compile_cache=str(tmp_path / "jax_cache"), log=lambda _: None)
+    real_train, trained = loop.train, []
+
+    def train(cfg, workdir, **kw):
+        trained.append(Path(workdir).name)
+        if trained.count("action_only-seed1") == 1 and trained[-1] == "action_only-seed1":  # killed here, once
+            raise KeyboardInterrupt
+        return real_train(cfg, workdir, **kw)
+
+    monkeypatch.setattr(loop, "train", train)
+    run = lambda: exp.run(config, tmp_path, progress=False, compile_cache=str(tmp_path / "jax_cache"),  # noqa: E731
+                          log=lambda _: None)
+    with pytest.raises(KeyboardInterrupt):
+        run()
+    seed0 = tmp_path / "eval" / "action_only" / "seed0" / "results.json"
+    before = seed0.stat().st_mtime_ns
+    # seed by seed: every arm of seed 0 (a stage 1 shared by two arms once), then seed 1
+    assert trained == ["stage1_adaptive-seed0", "stage1_action-seed0", "motion_pretrain-seed0",
+                       "action_pretrain-seed0", "action_only-seed0", "motion_drop-seed0", "action_only-seed1"]
+    results = run()
+    assert trained[7:] == ["action_only-seed1"]  # only the unfinished seed is trained again
+    assert seed0.stat().st_mtime_ns == before  # a finished seed's evaluation is reused, not redone
+
     on_disk = json.loads((tmp_path / "results.json").read_text())
-    assert on_disk["arms"].keys() == {"motion_pretrain", "from_scratch", "action_only"} == results["arms"].keys()
+    assert on_disk["arms"].keys() == set(config.arms) == results["arms"].keys()
+    assert on_disk["sources"] == "discrepant" and on_disk["arms"]["action_only"]["seeds"] == [0, 1]
     task = config.target_tasks[0]
     for arm, r in on_disk["arms"].items():
         cell = r["tasks"][task]
-        assert cell["episodes"] == 1 and cell["success"] in (0.0, 1.0)
-        assert 0 <= cell["ci95"][0] <= cell["success"] <= cell["ci95"][1] <= 1
+        assert cell["episodes"] == len(r["seeds"]) and cell["success"] in (0.0, 0.5, 1.0)
+        assert 0 <= cell["ci95"][0] <= cell["success"] <= cell["ci95"][1] <= 1 and cell["spread"] >= 0
         assert r["average"] == cell["success"] and r["train"]["steps"] == config.stage2_steps
+        for seed, per_seed in r["per_seed"].items():  # each arm x seed has its own results.json
+            assert json.loads((tmp_path / per_seed["results"]).read_text())["seed"] == int(seed)
+        assert set(r["paired"]) == {f"vs_{ref}" for ref in ("action_only", "action_pretrain") if ref != arm}
     assert on_disk["arms"]["action_only"]["evaluated_via"] == ("server" if has_client else "in-process")
-    assert on_disk["arms"]["from_scratch"]["evaluated_via"] == "in-process"
     assert on_disk["arms"]["action_only"]["motion"]["heldout"] is None  # generates no motion
     held = on_disk["arms"]["motion_pretrain"]["motion"]["heldout"]
     assert held["steps"] > 0 and 0 <= held["exact"] <= held["per_axis"] <= 1
-    assert on_disk["stage1"]["stage1_adaptive"]["steps"] == config.stage1_steps
+    skip = on_disk["arms"]["motion_drop"]["skip_motion"]
+    assert skip["tasks"][task]["episodes"] == 1 and skip["control_hz"] > 0
+    assert set(on_disk["steering"]["motion_pretrain"]) == {"move forward", "move backward", "move left",
+                                                           "move right", "move up", "move down"}
+    assert set(on_disk["stage1"]) == {"discrepant/stage1_adaptive-seed0", "discrepant/stage1_action-seed0"}
+    assert {k for k in on_disk["data"] if k.startswith("source")} == {"source mw_robot_slow_cm",
+                                                                     "source mw_robot_fast_vel"}
     table = (tmp_path / "table.md").read_text()
-    assert "Δ Avg." in table and task in table and "w/o motion" in table
+    assert "Δ Avg." in table and task in table and "w/o motion" in table and "Full mode" in table
+    assert "vs action pretraining" in table and "move up" in table and "without motion text" in table
     for name in ("success.png", "curves.png", f"strips/{task}.png", f"rollouts/{task}.gif"):
         assert (tmp_path / name).stat().st_size > 1000, name
 

@@ -79,6 +79,10 @@ class PoseLayout:
     position_at: int = 0
     rotation_at: int = 3
     gripper_at: int | None = None
+    # The stored xyz's axes as the standard frame's (+x forward, +y left, +z up): standard axis i is the stored
+    # component axes[i] ("x", "y" or "z", optionally "-"): a robot recording (right, forward, up) declares
+    # ("y", "-x", "z"). Positions only; a rotation is read as stored.
+    axes: tuple[str, str, str] = ("x", "y", "z")
 
     @property
     def width(self) -> int:
@@ -88,7 +92,11 @@ class PoseLayout:
         return max(ends)
 
     def position(self, v: np.ndarray) -> np.ndarray:
-        return v[:, self.position_at:self.position_at + 3]
+        xyz = v[:, self.position_at:self.position_at + 3]
+        if self.axes == ("x", "y", "z"):
+            return xyz
+        return np.stack([(-1.0 if a[0] == "-" else 1.0) * xyz[:, "xyz".index(a[-1])] for a in self.axes],
+                        axis=1).astype(xyz.dtype)
 
     def euler(self, v: np.ndarray) -> np.ndarray:
         if self.rotation == "none":
@@ -140,7 +148,7 @@ def _layout(problems: list[str], where: str, block: Any, *, is_action: bool) -> 
     if not isinstance(block, Mapping):
         problems.append(f"{where}: must be an object with at least 'key'")
         return None
-    known = {"key", "rotation", "position_at", "rotation_at"} | (
+    known = {"key", "rotation", "position_at", "rotation_at", "axes"} | (
         {"gripper_at", "encoding", "gripper"} if is_action else set())
     for extra in sorted(set(block) - known):
         problems.append(f"{where}.{extra}: unknown key (known: {', '.join(sorted(known))})")
@@ -162,7 +170,14 @@ def _layout(problems: list[str], where: str, block: Any, *, is_action: bool) -> 
         ints[name] = value
     if not is_action:
         ints.pop("gripper_at")
-    return PoseLayout(key=block["key"], rotation=rotation, **ints) if ok else None
+    axes = block.get("axes", ["x", "y", "z"])
+    signed = {sign + a for a in "xyz" for sign in ("", "-")}
+    if (not isinstance(axes, (list, tuple)) or len(axes) != 3
+            or not all(isinstance(a, str) and a in signed for a in axes) or sorted(a[-1] for a in axes) != list("xyz")):
+        problems.append(f"{where}.axes: the stored component of standard x, y, z (forward, left, up), each of x, y, z "
+                        f"once with an optional '-', like [\"y\", \"-x\", \"z\"]; got {axes!r}")
+        ok = False
+    return PoseLayout(key=block["key"], rotation=rotation, axes=tuple(axes), **ints) if ok else None
 
 
 def _gripper(problems: list[str], where: str, block: Any) -> GripperRule | None:

@@ -129,6 +129,9 @@ class PipelineConfig:
     # its raw proprio vector (DatasetSpec.proprio_key; Batch.state, normalized with the dataset's "state" q01/q99).
     wrist_camera: bool = False
     state: bool = False
+    # "finetune" stage only: this share of training samples is built without the motion turn (as "action_only":
+    # action targets only), drawn per sample from the record's rng, so a policy can also act without speaking motion.
+    motion_drop_rate: float = 0.0
 
     def __post_init__(self):
         if isinstance(self.datasets, str) or not self.datasets:
@@ -166,6 +169,9 @@ class PipelineConfig:
         for name in ("wrist_camera", "state"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"PipelineConfig.{name} must be true or false, got {getattr(self, name)!r}")
+        if not 0.0 <= self.motion_drop_rate < 1.0 or (self.motion_drop_rate and self.stage != "finetune"):
+            raise ValueError(f"PipelineConfig.motion_drop_rate must be in [0, 1) and only used with stage 'finetune', "
+                             f"got {self.motion_drop_rate} with stage {self.stage!r}")
         if not self.log_every_s > 0:
             raise ValueError(f"PipelineConfig.log_every_s must be > 0, got {self.log_every_s}")
 

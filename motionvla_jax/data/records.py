@@ -177,7 +177,10 @@ class SampleLoader(grain.transforms.RandomMap):
         config, plan, local = self.config, self.plans[dataset_index], self._process_local()
         loaded, codes = self.episode(dataset_index, episode)
         action = normalize_actions(loaded.actions[step], plan.action_statistics)
-        prompt = local["prompts"].build(loaded.instruction, config.stage, motion=motion.code_to_text(codes[step]),
+        stage = config.stage
+        if config.motion_drop_rate and rng is not None and rng.random() < config.motion_drop_rate:
+            stage = "action_only"  # the motion turn dropped (PipelineConfig.motion_drop_rate)
+        prompt = local["prompts"].build(loaded.instruction, stage, motion=motion.code_to_text(codes[step]),
                                         action_ids=local["actions"].encode(action))
         if len(prompt) > config.seq_len:
             raise skips.PromptTooLongError(f"the prompt needs {len(prompt)} tokens, seq_len is {config.seq_len}",

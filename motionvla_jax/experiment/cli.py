@@ -17,7 +17,7 @@ def register(subparsers) -> None:
                                                "success table, plots and results.json")
     modes = mw.add_mutually_exclusive_group()
     for mode, text in (("quick", "a few minutes on 2 cores (default; what `motionvla demo` runs)"),
-                       ("full", "the real measurement, about an hour on 2 cores"),
+                       ("full", "the real measurement, about 2 hours on 2 cores"),
                        ("ci", "seconds of training: checks the whole path, numbers mean nothing")):
         modes.add_argument(f"--{mode}", dest="mode", action="store_const", const=mode, help=text)
     modes.add_argument("--config", metavar="FILE", help="an experiment file instead of a mode "
@@ -45,6 +45,17 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--arms", help="comma-separated arms to run (default: the mode's; action_only is required)")
     parser.add_argument("--state", action="store_true",
                         help="every arm also sees the hand state (proprio token); default: image + instruction only")
+    sources = parser.add_mutually_exclusive_group()
+    sources.add_argument("--discrepant", dest="sources", action="store_const", const="discrepant",
+                         help="stage-1 sources from three simulated robots that disagree in control rate, units, "
+                              "axes and gripper, each its own declared dataset (sim/robots.py)")
+    sources.add_argument("--uniform", dest="sources", action="store_const", const="uniform",
+                         help="stage-1 sources in the targets' one convention (metaworld_v3)")
+    parser.add_argument("--seeds", type=int, help="training seeds of the seeded arms (default: the mode's)")
+    parser.add_argument("--motion-drop-rate", type=float,
+                        help="the motion_drop arm's share of stage-2 samples without the motion turn")
+    parser.add_argument("--steer-episodes", type=int,
+                        help="initial states per task for the motion-steering check (0: none)")
     parser.add_argument("--no-server", action="store_true", help="evaluate every arm in process (no websocket arm)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
@@ -60,7 +71,8 @@ def config_from_args(args: argparse.Namespace):
     if args.stage1_steps:
         config = config.replace(stage1_steps=args.stage1_steps)
     for flag, field in (("eval_episodes", "eval_episodes"), ("max_steps", "eval_max_steps"),
-                        ("target_episodes", "target_episodes")):
+                        ("target_episodes", "target_episodes"), ("sources", "sources"), ("seeds", "seeds"),
+                        ("motion_drop_rate", "motion_drop_rate"), ("steer_episodes", "steer_episodes")):
         if getattr(args, flag) is not None:
             config = config.replace(**{field: getattr(args, flag)})
     if args.target_tasks:
@@ -68,7 +80,8 @@ def config_from_args(args: argparse.Namespace):
     if args.arms:
         arms = tuple(a.strip() for a in args.arms.split(",") if a.strip())
         server = config.server_arm if config.server_arm in arms else None
-        config = config.replace(arms=arms, server_arm=server)
+        config = config.replace(arms=arms, server_arm=server,
+                                skip_motion_eval=tuple(a for a in config.skip_motion_eval if a in arms))
     if args.no_server:
         config = config.replace(server_arm=None)
     if args.state:

@@ -120,7 +120,7 @@ class Policy:
     def __init__(self, model, config, statistics: Mapping[str, Any], *, unnorm_key: str | None = None,
                  tokenizer=None, temperature: float = 0.0, seed: int = 0, center_crop: bool | None = None,
                  prompt_len: int | None = None, prompt_bucket: int = 16, checkpoint: str | None = None,
-                 step: int | None = None, observation: Mapping[str, Any] | None = None):
+                 step: int | None = None, skip_motion: bool = False, observation: Mapping[str, Any] | None = None):
         data = config.data if hasattr(config, "data") else config  # TrainConfig or PipelineConfig
         self.config, self.data_config, self.model = config, data, model
         self.stage = data.stage
@@ -159,6 +159,12 @@ class Policy:
         self.grammar = build_grammar(self.builder, with_actions=self.stage != "pretrain")
         self.generates_motion = self.stage != "action_only"
         self.generates_actions = self.stage != "pretrain"
+        # skip_motion: a motion + action checkpoint decodes its action straight after the instruction, as the
+        # "action_only" prompt does, without generating the motion text first (an override still conditions it).
+        if skip_motion and self.stage != "finetune":
+            raise PolicyInputError(f"skip_motion: only a finetune (motion + action) checkpoint can skip its motion "
+                                   f"text; this one is {self.stage}")
+        self.skip_motion = bool(skip_motion)
         self.prompt_len = int(prompt_len or data.seq_len)
         # The cap is the longest path from the motion start even for action_only: the while loop stops at the
         # final state anyway, and finetune / action_only policies of one model then share one compiled program.
@@ -270,7 +276,7 @@ class Policy:
             raise PolicyInputError(f"{field} must be a str, got {type(instruction).__name__}")
         try:
             if motion is None:
-                return self.builder.for_inference(instruction, self.stage)
+                return self.builder.for_inference(instruction, "action_only" if self.skip_motion else self.stage)
             # system + user + motion turns exactly as training writes them, then the assistant header
             turns = self.builder.build(instruction, "pretrain", motion=motion).ids
             return np.concatenate([turns, self.builder.headers["assistant"]]).astype(np.int32)
@@ -358,7 +364,7 @@ class Policy:
             tokens[b, : len(ids)] = ids
             lengths[b] = len(ids)
             starts[b] = self.grammar.action_start if motion is not None or not self.generates_motion \
-                else self.grammar.motion_start
+                or self.skip_motion else self.grammar.motion_start
         t1 = time.perf_counter()
         key = jax.random.fold_in(self._base_key, next(self._calls))
         greedy = temperature == 0.0
@@ -381,7 +387,7 @@ class Policy:
         return dataclasses.replace(result, timing=timing)
 
     def _finish(self, texts, action_ids, overridden, counts) -> BatchResult:
-        codes = np.stack([text_to_code(t) for t in texts]) if self.generates_motion else None
+        codes = np.stack([text_to_code(t) for t in texts]) if self.generates_motion and all(texts) else None
         if not self.generates_actions:
             return BatchResult(None, texts, codes, None, None, overridden, counts, {})
         ids = np.stack(action_ids).astype(np.int32)

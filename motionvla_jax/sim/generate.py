@@ -5,6 +5,9 @@ succeed (failures are skipped and counted). The 80 Hz physics is recorded at 10 
 frame and hand state at the start of its 8-step window and the 7-D action that sums the window's clipped commands
 (``metaworld_env.standard_action``); the episode stops with the window in which the task first succeeds.
 
+``GenerateConfig.robot`` records the same experts as another simulated robot (``sim.robots``: its rate, units,
+axes and gripper sign), under the robot's dataset name with its ``motionvla_dataset.json`` declaration beside it.
+
 Resumable: each finished episode is kept as an ``.npz`` under ``OUT/.metaworld_episodes/`` (keyed by task, seed,
 index, image size and camera), so an interrupted run redoes only what is missing; the RLDS dataset itself is written
 once at the end through the project's tfds writer (``data.fixtures.write_episodes``). Deterministic per seed.
@@ -26,6 +29,7 @@ import numpy as np
 
 from motionvla_client.results import package_versions
 from motionvla_jax.sim import metaworld_env as mw
+from motionvla_jax.sim import robots as rb
 
 DATASET = "metaworld_v3"  # registry name; DIR/metaworld_v3/1.0.0
 VERSION = "1.0.0"
@@ -41,6 +45,7 @@ class GenerateConfig:
     seed: int = 0  # first MT1 seed of the initial states
     camera: mw.CameraConfig = mw.CameraConfig()
     overwrite: bool = False
+    robot: rb.RobotConvention = rb.STANDARD  # the recording convention; STANDARD = the registered metaworld_v3
 
     def __post_init__(self):
         object.__setattr__(self, "tasks", mw.check_tasks(self.tasks))
@@ -71,8 +76,10 @@ class ExpertEpisode:
         return len(self.actions)
 
 
-def expert_episode(env: mw.MetaWorldEnv, init: mw.InitialState, policy) -> ExpertEpisode:
-    """Run the scripted expert from ``init``, recording at the policy rate (see the module docstring)."""
+def expert_episode(env: mw.MetaWorldEnv, init: mw.InitialState, policy, substeps: int = mw.SUBSTEPS
+                   ) -> ExpertEpisode:
+    """Run the scripted expert from ``init``, one dataset step per ``substeps`` physics steps (see the module
+    docstring); actions in the project's standard convention."""
     obs = env.reset(init)
     images, actions, states, full, window = [], [], [], [], []
     success_at = -1
@@ -88,7 +95,7 @@ def expert_episode(env: mw.MetaWorldEnv, init: mw.InitialState, policy) -> Exper
         obs, _, ok = env.step(command)
         if ok and success_at < 0:
             success_at = env.sim_steps
-        if len(window) == mw.SUBSTEPS or success_at > 0 or env.done:
+        if len(window) == substeps or success_at > 0 or env.done:
             actions.append(mw.standard_action(np.stack(window)))
             window = []
             if success_at > 0:
@@ -97,30 +104,34 @@ def expert_episode(env: mw.MetaWorldEnv, init: mw.InitialState, policy) -> Exper
                          np.stack(full), success_at)
 
 
-def rlds_episode(episode: ExpertEpisode, image_encoder) -> dict:
-    """One episode as a nested dict in the raw schema of ``data.schemas.metaworld_schema``."""
+def rlds_episode(episode: ExpertEpisode, image_encoder, robot: rb.RobotConvention = rb.STANDARD) -> dict:
+    """One episode as a nested dict in the raw schema of ``data.schemas.metaworld_schema``, as ``robot`` records
+    it (its action units, axes and gripper; its hand-state axes)."""
     instruction = mw.TASKS[episode.task]
     n = len(episode)
+    actions, states = episode.actions, episode.states
+    if robot != rb.STANDARD:
+        actions, states = robot.encode_actions(actions), robot.encode_states(states)
     steps = []
     for t in range(n):
         last = t == n - 1
         steps.append({
             "is_first": t == 0, "is_last": last, "is_terminal": last and episode.success,
             "reward": np.float32(last and episode.success), "discount": np.float32(1.0),
-            "action": episode.actions[t], "language_instruction": instruction,
-            "observation": {"image": image_encoder(episode.images[t]), "state": episode.states[t],
+            "action": actions[t], "language_instruction": instruction,
+            "observation": {"image": image_encoder(episode.images[t]), "state": states[t],
                             "full_state": episode.full_states[t]},
         })
     meta = {"file_path": f"metaworld/{episode.task}/seed{episode.seed}/{episode.index}", "task": episode.task,
             "init_seed": np.int32(episode.seed), "init_index": np.int32(episode.index),
-            "success_substep": np.int32(episode.success_substep), "control_hz": np.float32(mw.CONTROL_HZ),
+            "success_substep": np.int32(episode.success_substep), "control_hz": np.float32(robot.control_hz),
             "sim_hz": np.float32(mw.SIM_HZ)}
     return {"steps": steps, "episode_metadata": meta}
 
 
 def _cache_key(config: GenerateConfig, init: mw.InitialState) -> str:
     camera = json.dumps(dataclasses.asdict(config.camera), sort_keys=True)
-    digest = hashlib.sha256(f"{config.image_size}|{camera}|{mw.SUBSTEPS}".encode()).hexdigest()[:10]
+    digest = hashlib.sha256(f"{config.image_size}|{camera}|{config.robot.substeps}".encode()).hexdigest()[:10]
     return f"{init.task}_s{init.seed}_{init.index}_{digest}.npz"
 
 
@@ -141,7 +152,7 @@ def _load(path: Path, init: mw.InitialState) -> ExpertEpisode:
 
 @dataclasses.dataclass(frozen=True)
 class GenerateResult:
-    path: Path  # OUT/metaworld_v3/1.0.0
+    path: Path  # OUT/NAME/1.0.0 (NAME: metaworld_v3 or the robot's)
     episodes: dict[str, int]  # successful episodes per task
     failures: dict[str, int]  # expert failures skipped per task
     steps: int
@@ -154,10 +165,13 @@ def generate(config: GenerateConfig, *, progress: bool = True) -> GenerateResult
     from motionvla_jax.data import fixtures
     from motionvla_jax.data.schemas import metaworld_schema
 
-    final = Path(config.out) / DATASET / VERSION
-    request = json.loads(json.dumps({"tasks": list(config.tasks), "episodes": config.episodes,
-                                     "image_size": config.image_size, "seed": config.seed,
-                                     "camera": dataclasses.asdict(config.camera)}))
+    name, robot = config.robot.name, config.robot
+    final = Path(config.out) / name / VERSION
+    fields = {"tasks": list(config.tasks), "episodes": config.episodes, "image_size": config.image_size,
+              "seed": config.seed, "camera": dataclasses.asdict(config.camera)}
+    if robot != rb.STANDARD:
+        fields["robot"] = dataclasses.asdict(robot)
+    request = json.loads(json.dumps(fields))
     marker = final / "generation.json"
     if final.exists():
         if marker.is_file() and json.loads(marker.read_text())["request"] == request and not config.overwrite:
@@ -186,7 +200,7 @@ def generate(config: GenerateConfig, *, progress: bool = True) -> GenerateResult
                     reused += 1
                 else:
                     env = env or mw.MetaWorldEnv(task, image_size=config.image_size, camera=config.camera)
-                    episode = expert_episode(env, init, policy)
+                    episode = expert_episode(env, init, policy, robot.substeps)
                     _save(path, episode)
                 if not episode.success:
                     failures[task] += 1
@@ -207,24 +221,33 @@ def generate(config: GenerateConfig, *, progress: bool = True) -> GenerateResult
     if reused:
         print(f"reused {reused} expert episodes recorded earlier in {cache}", file=sys.stderr)
     schema = metaworld_schema(config.image_size)
-    episodes = [rlds_episode(e, fixtures.encode_jpeg) for e in kept]
+    episodes = [rlds_episode(e, fixtures.encode_jpeg, robot) for e in kept]
     steps = sum(len(e) for e in kept)
     # Written beside the final place and renamed into it with its marker: DIR/NAME/VERSION is complete or absent.
     with tempfile.TemporaryDirectory(prefix=".metaworld_write_", dir=config.out) as scratch:
-        written = fixtures.write_episodes(DATASET, VERSION, {"train": episodes}, scratch, schema=schema,
+        written = fixtures.write_episodes(name, VERSION, {"train": episodes}, scratch, schema=schema,
                                           description=_description(config))
         (written / marker.name).write_text(json.dumps(
             {"request": request, "episodes": counts, "failures": failures, "steps": steps,
-             "control_hz": mw.CONTROL_HZ, "sim_hz": mw.SIM_HZ,
+             "control_hz": robot.control_hz, "sim_hz": mw.SIM_HZ,
              "versions": package_versions(("metaworld", "mujoco", "gymnasium", "tensorflow-datasets"))}, indent=2))
         if final.exists():
             shutil.rmtree(final)
         final.parent.mkdir(parents=True, exist_ok=True)
+        if robot != rb.STANDARD:  # declared like a user's own dataset, beside its versions (before them)
+            from motionvla_jax.atomic import write_text
+            from motionvla_jax.data.declared import DECLARATION_FILE
+
+            write_text(final.parent / DECLARATION_FILE, json.dumps(robot.declaration(), indent=2) + "\n")
         os.replace(written, final)
     return GenerateResult(final, counts, failures, steps)
 
 
 def _description(config: GenerateConfig) -> str:
+    if config.robot != rb.STANDARD:
+        return (f"Meta-World v3 scripted-expert demonstrations ({', '.join(config.tasks)}) recorded as the simulated "
+                f"robot {config.robot.name}: {config.robot.declaration()['notes']}. Images {config.image_size}px. "
+                f"Declared in ../motionvla_dataset.json.")
     return (f"Meta-World v3 scripted-expert demonstrations ({', '.join(config.tasks)}), recorded at "
             f"{mw.CONTROL_HZ:g} Hz from {mw.SIM_HZ:g} Hz physics ({mw.SUBSTEPS} physics steps per step; action = "
             f"sum of the clipped xyz commands x {mw.ACTION_SCALE_M} m in the standard frame +x forward/+y left/+z up, "
