@@ -6,7 +6,8 @@
 #   launch/local_multihost.sh N [--devices-per-process D] [--port P] -- python -m your.module args...
 #
 # Each process's output is prefixed with [i]. When one process exits non-zero the others are stopped at once and
-# the script exits with that status.
+# the script exits with that status. Status 75 means the process group did not form within MOTIONVLA_INIT_TIMEOUT_S
+# (a peer or the coordinator never joined; the process's one error line names which): start the job again.
 set -euo pipefail
 
 usage() { echo "usage: $0 N [--devices-per-process D] [--port P] -- command..." >&2; exit 2; }
@@ -55,7 +56,9 @@ for ((left = num; left > 0; left--)); do
   if wait -n; then rc=0; else rc=$?; fi
   if [ "$rc" -ne 0 ] && [ "$status" -eq 0 ]; then
     status=$rc
-    echo "local_multihost: a process exited with status $rc; stopping the others" >&2
+    why=""
+    [ "$rc" -eq 75 ] && why=" (the process group did not form in time)"
+    echo "local_multihost: a process exited with status $rc$why; stopping the others" >&2
     stop_all
   fi
 done

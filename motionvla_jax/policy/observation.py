@@ -17,8 +17,6 @@ from typing import Any
 
 import numpy as np
 
-from motionvla_jax.policy.policy import PolicyInputError
-
 UNNORM_KEY = "unnorm_key"  # optional request key: the dataset (robot) the client means
 
 # Meta-World's conventions as sim/metaworld_env.py defines them (tests/test_faults_server.py checks these values
@@ -26,6 +24,10 @@ UNNORM_KEY = "unnorm_key"  # optional request key: the dataset (robot) the clien
 METAWORLD_SUBSTEPS = 8
 METAWORLD_ACTION_SCALE_M = 0.01
 METAWORLD_MAX_POLICY_STEPS = 63  # ceil(500 physics steps / 8)
+
+
+class RequestMismatchError(ValueError):
+    """A request whose observation is not of this checkpoint's robot or dataset; the message names the key."""
 
 
 def _libero(name: str) -> dict[str, Any]:
@@ -119,7 +121,7 @@ def state_width(policy) -> int | None:
 
 
 def check_request(policy, obj: Mapping[str, Any], state) -> None:
-    """``PolicyInputError`` for a request that names another dataset than the one served, or sends a state of
+    """``RequestMismatchError`` for a request that names another dataset than the one served, or sends a state of
     another width than that dataset records."""
     if UNNORM_KEY in obj and obj[UNNORM_KEY] is not None:
         value = obj[UNNORM_KEY]
@@ -127,14 +129,14 @@ def check_request(policy, obj: Mapping[str, Any], state) -> None:
             value = value.decode("utf-8", "replace")
         known = sorted(policy.statistics)
         if not isinstance(value, str):
-            raise PolicyInputError(f"{UNNORM_KEY!r} must be a dataset name (str), got {type(value).__name__}")
+            raise RequestMismatchError(f"{UNNORM_KEY!r} must be a dataset name (str), got {type(value).__name__}")
         if value != policy.unnorm_key:
             held = (f"the checkpoint also holds {value!r}: start a server with --unnorm-key {value}"
                     if value in policy.statistics else f"the checkpoint knows {known}")
-            raise PolicyInputError(f"{UNNORM_KEY!r} {value!r} does not fit this server, which serves "
+            raise RequestMismatchError(f"{UNNORM_KEY!r} {value!r} does not fit this server, which serves "
                                    f"{policy.unnorm_key!r} ({held}); the observation is of another robot or dataset")
     width = state_width(policy)
     if state is not None and width is not None and np.asarray(state).size != width:
-        raise PolicyInputError(f"'observation/state' has {np.asarray(state).size} values; dataset "
+        raise RequestMismatchError(f"'observation/state' has {np.asarray(state).size} values; dataset "
                                f"{policy.unnorm_key!r} of this checkpoint records {width}-D states (another robot's "
                                f"state?)")

@@ -30,7 +30,7 @@ import time
 import numpy as np
 
 from motionvla_jax.policy import wire
-from motionvla_jax.policy.observation import check_request
+from motionvla_jax.policy.observation import RequestMismatchError, check_request
 from motionvla_jax.policy.policy import Policy, PolicyInputError
 
 logger = logging.getLogger(__name__)
@@ -206,7 +206,7 @@ class PolicyServer:
                     job = _Job(request, self._loop.create_future(), time.perf_counter())
                     await self._queue.put(job)
                     result, timing = await job.future
-                except (wire.WireError, PolicyInputError) as err:
+                except (wire.WireError, PolicyInputError, RequestMismatchError) as err:
                     self.counts["errors"] += 1
                     await websocket.send(ERROR_PREFIX + str(err))
                     continue

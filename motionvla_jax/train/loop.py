@@ -29,10 +29,9 @@ from motionvla_jax.train.metrics import METRICS_FILE
 from motionvla_jax.train.config import (MESH_AXES, TrainConfig, TrainConfigError, data_config,  # noqa: F401
                                         validate_runtime)
 from motionvla_jax.train.step import finish_metrics, make_eval_step, make_train_step, statistics_table
+from motionvla_jax.train.workdir import CONFIG_FILE
 
 logger = logging.getLogger(__name__)
-
-CONFIG_FILE = "config.json"
 
 
 class TargetsDroppedError(TrainConfigError):
@@ -120,7 +119,9 @@ def tokenizer_facts(config: TrainConfig) -> dict[str, Any]:
 
 
 def _write_config(workdir: Path, config: TrainConfig) -> None:
+    """``WORKDIR/config.json``; a resume's changes (only ``workdir.RESUMABLE`` fields get this far) are logged."""
     from motionvla_jax.atomic import write_text
+    from motionvla_jax.train.workdir import changed_fields
 
     path = workdir / CONFIG_FILE
     if path.exists():
@@ -129,19 +130,56 @@ def _write_config(workdir: Path, config: TrainConfig) -> None:
         except (ValueError, json.JSONDecodeError) as err:
             logger.warning("%s: unreadable (%s); it is replaced", path, err)
         else:
-            changed = _diff(old.to_dict(), config.to_dict())
+            changed = changed_fields(old.to_dict(), config.to_dict())
             if changed:
-                logger.warning("%s: this run differs from the saved config in %s", path, ", ".join(changed[:12]))
+                logger.info("%s: this run changes %s", path, ", ".join(changed[:12]))
     write_text(path, json.dumps(config.to_dict(), indent=2) + "\n")
 
 
-def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
-    if isinstance(a, dict) and isinstance(b, dict):
-        out = []
-        for key in sorted(set(a) | set(b)):
-            out += _diff(a.get(key), b.get(key), f"{prefix}.{key}" if prefix else key)
-        return out
-    return [] if a == b else [prefix]
+def _claim_workdir(workdir: Path, config: TrainConfig):
+    """``workdir.claim`` on process 0 (lock, resume check), its refusal raised on every process of the job: the
+    others would otherwise wait in a collective for a process 0 that has stopped."""
+    from motionvla_jax.train import workdir as wd
+
+    error, held = None, wd.Claim(None)
+    try:
+        held = wd.claim(workdir, config, process_index=jax.process_index())
+    except (ValueError, OSError) as err:  # TrainConfigError and the output / config-reading errors
+        error = err
+    if jax.process_count() > 1:
+        text = _text_from_process_0(str(error) if error is not None else "")
+        if text and error is None:
+            error = TrainConfigError(f"process 0 refused the workdir: {text}")
+    if error is not None:
+        held.release()
+        raise error
+    return held
+
+
+def _text_from_process_0(text: str, size: int = 2048) -> str:
+    """Process 0's ``text`` on every process (a fixed-size byte buffer through a collective)."""
+    from jax.experimental import multihost_utils
+
+    buffer = np.zeros(size, np.uint8)
+    data = text.encode()[:size]
+    buffer[:len(data)] = np.frombuffer(data, np.uint8)
+    out = np.asarray(multihost_utils.broadcast_one_to_all(buffer))
+    return bytes(out[out != 0].astype(np.uint8)).decode(errors="replace")
+
+
+def _set_aside_damaged(mgr, restored: int, workdir: Path) -> None:
+    """After a restore fell back past damaged newer steps: move them aside (process 0), so this run saves those
+    steps again; every process reloads its manager after the move."""
+    if not any(s > restored for s in mgr.all_steps()):
+        return
+    if jax.process_index() == 0:
+        ckpt.set_aside_damaged(mgr, restored)
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(f"damaged checkpoints of {workdir} set aside")
+        if jax.process_index() != 0:
+            mgr.reload()
 
 
 def init_params(config: TrainConfig, parts: st.Parts, shardings: tuple[dict, dict]) -> tuple[dict, dict]:
@@ -313,22 +351,33 @@ class Trainer:
 
 
 def train(config: TrainConfig, workdir: str) -> TrainResult:
-    """Runs (or resumes) ``config`` in ``workdir`` to ``config.steps``; every process of the job calls this."""
-    from motionvla_jax.data.pipeline import build_pipeline
-    from motionvla_jax.data.sharding import to_global
-    from motionvla_jax.train.metrics import MetricsWriter, StepTimer
-    from motionvla_jax.train.evaluate import HeldOutEvaluator
+    """Runs (or resumes) ``config`` in ``workdir`` to ``config.steps``; every process of the job calls this.
 
+    The workdir is locked for the run (a second job on it is refused, ``train.workdir``) and a workdir holding a
+    run of another config is refused before anything is written."""
     if "://" in str(workdir):
         raise TrainConfigError(f"--workdir {workdir}: object-store URIs are not supported yet; use a directory every "
                                f"process sees (NFS, a mounted bucket)")
     workdir_path = Path(workdir).absolute()
     mesh = build_mesh(config)  # validates the config against this machine before anything compiles
+    held = _claim_workdir(workdir_path, config)
+    try:
+        return _train(config, workdir_path, mesh)
+    finally:
+        held.release()
+
+
+def _train(config: TrainConfig, workdir_path: Path, mesh) -> TrainResult:
+    """``train`` in a claimed workdir."""
+    from motionvla_jax.data.llava import open_pipeline
+    from motionvla_jax.data.sharding import to_global
+    from motionvla_jax.train.metrics import MetricsWriter, StepTimer
+    from motionvla_jax.train.evaluate import HeldOutEvaluator
+
     if jax.process_index() == 0:
         from motionvla_jax.atomic import output_error
 
         try:
-            workdir_path.mkdir(parents=True, exist_ok=True)
             _write_config(workdir_path, config)
         except OSError as err:
             raise output_error(workdir_path, err) from None
@@ -343,12 +392,15 @@ def train(config: TrainConfig, workdir: str) -> TrainResult:
     trainer.set_statistics(trainer_stats)
     iterator = iter(pipeline)
     mgr = ckpt.manager(workdir_path, keep=config.checkpoint.keep, async_save=config.checkpoint.async_save)
-    assets = ckpt.assets_dict(config, statistics, tokenizer_facts(config))
+    from motionvla_jax.train import data_facts
+
+    assets = ckpt.assets_dict(config, statistics, tokenizer_facts(config), data_facts.record(config))
     start = 0
     if mgr.latest_step() is not None:
         start, restored = ckpt.restore(mgr, params_target=None if trainer.lora else trainer.params_target(),
                                        state_target=trainer.state_target(), iterator=iterator)
         _same_step_everywhere(start, workdir_path)
+        _set_aside_damaged(mgr, start, workdir_path)
         if trainer.lora:  # the frozen base from init again, the trained adapters from the state item
             _, rest = init_params(config, trainer.parts, trainer.shardings)
             trainable = restored[ckpt.STATE]["adapters"]
