@@ -21,7 +21,7 @@ from motionvla_jax.parallel import distributed
 from motionvla_jax.train import presets
 from motionvla_jax.train.loop import train
 from motionvla_jax.train.metrics import latest_rows, read_metrics
-from motionvla_jax.train.workdir import ResumeMismatchError, WorkdirLock, resume_conflicts
+from motionvla_jax.train.workdir import ResumeMismatchError, WorkdirLock, check_resume, resume_conflicts
 
 NAME = "tiny-finetune-libero_spatial"
 DATASET = "libero_spatial_no_noops"
@@ -73,7 +73,14 @@ def test_a_second_run_on_a_busy_workdir_is_refused_naming_the_holder(data_dir, t
             WorkdirLock(workdir).acquire()
 
 
-def test_resume_checks_allow_cadence_and_length_only():
+def test_resume_checks_allow_cadence_and_length_only(tmp_path):
+    # A workdir whose earlier run wrote only config.json (it died before a metric or a checkpoint) starts afresh;
+    # one with metrics of another config is refused.
+    (tmp_path / "config.json").write_text(json.dumps(presets.get("tiny-pretrain-oxe7").to_dict()))
+    check_resume(tmp_path, presets.get(NAME))
+    (tmp_path / "metrics.jsonl").write_text('{"step": 1}\n')
+    with pytest.raises(ResumeMismatchError, match="data.stage"):
+        check_resume(tmp_path, presets.get(NAME))
     old = presets.get(NAME).to_dict()
     new = presets.get(NAME).replace(steps=99, log=dataclasses.replace(presets.get(NAME).log, every=3)).to_dict()
     assert resume_conflicts(old, new) == []

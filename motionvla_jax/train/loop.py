@@ -121,7 +121,7 @@ def tokenizer_facts(config: TrainConfig) -> dict[str, Any]:
 def _write_config(workdir: Path, config: TrainConfig) -> None:
     """``WORKDIR/config.json``; a resume's changes (only ``workdir.RESUMABLE`` fields get this far) are logged."""
     from motionvla_jax.atomic import write_text
-    from motionvla_jax.train.workdir import changed_fields
+    from motionvla_jax.train.workdir import changed_fields, resume_conflicts
 
     path = workdir / CONFIG_FILE
     if path.exists():
@@ -131,7 +131,11 @@ def _write_config(workdir: Path, config: TrainConfig) -> None:
             logger.warning("%s: unreadable (%s); it is replaced", path, err)
         else:
             changed = changed_fields(old.to_dict(), config.to_dict())
-            if changed:
+            conflicts = resume_conflicts(old.to_dict(), config.to_dict())
+            if conflicts:  # only a workdir without checkpoints or metrics gets here (workdir.check_resume)
+                logger.warning("%s: replaced by a fresh start of another config (it differs in %s; the workdir held "
+                               "no checkpoint or metrics of the old one)", path, ", ".join(conflicts[:12]))
+            elif changed:
                 logger.info("%s: this run changes %s", path, ", ".join(changed[:12]))
     write_text(path, json.dumps(config.to_dict(), indent=2) + "\n")
 
