@@ -8,10 +8,13 @@ caller, never module state. Resolution is forgiving in three ways so that one ta
 - a mesh axis already used by an earlier dimension of the same array is not used again;
 - when the array shape is known, mesh axes are kept only while their product divides the dimension
   (2 KV heads on a 4-way model axis stay replicated).
+The last two fall back to replication where the table asked for sharding; ``fallbacks`` says where and why, so
+that a 256-way FSDP run that keeps whole weights on every device says so at startup (``replication_report``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -62,6 +65,15 @@ def _as_tuple(axes: MeshAxes) -> tuple[str, ...]:
     return (axes,) if isinstance(axes, str) else tuple(axes)
 
 
+@dataclasses.dataclass(frozen=True)
+class Fallback:
+    """A mesh axis (of size > 1) that the rules asked to shard a dimension on and resolution dropped."""
+    dim: int
+    logical: str
+    axis: str
+    why: str
+
+
 def logical_to_spec(
     logical_axes: Sequence[str | None],
     rules: Rules = DEFAULT_RULES,
@@ -74,6 +86,18 @@ def logical_to_spec(
     ``mesh_axis_sizes`` (axis name -> size) enables dropping absent axes and, with ``shape``, the
     divisibility check; without it only the once-per-array rule applies.
     """
+    return _resolve(logical_axes, rules, mesh_axis_sizes, shape)[0]
+
+
+def fallbacks(logical_axes: Sequence[str | None], rules: Rules = DEFAULT_RULES, *,
+              mesh_axis_sizes: Mapping[str, int], shape: Sequence[int]) -> list[Fallback]:
+    """The mesh axes ``logical_to_spec`` dropped for this array although the mesh has them (size > 1): a
+    dimension the axes do not divide, or an axis an earlier dimension already took."""
+    return _resolve(logical_axes, rules, mesh_axis_sizes, shape)[1]
+
+
+def _resolve(logical_axes, rules, mesh_axis_sizes, shape) -> tuple[PartitionSpec, list[Fallback]]:
+    dropped: list[Fallback] = []
     table = _rules_dict(rules)
     if shape is not None and len(shape) != len(logical_axes):
         raise ValueError(f"logical axes {tuple(logical_axes)} do not match an array of shape {tuple(shape)}")
@@ -88,8 +112,12 @@ def logical_to_spec(
                 f"logical axis {name!r} has no rule; known names: {sorted(table)} (add it with extend_rules)"
             )
         kept: list[str] = []
-        for axis in _as_tuple(table[name]):
+        wanted = _as_tuple(table[name])
+        for k, axis in enumerate(wanted):
             if axis in used:
+                if mesh_axis_sizes is not None and mesh_axis_sizes.get(axis, 1) > 1:
+                    dropped.append(Fallback(dim, name, axis, f"mesh axis {axis!r} already shards an earlier "
+                                                             f"dimension of this array"))
                 continue
             if mesh_axis_sizes is not None:
                 if axis not in mesh_axis_sizes:
@@ -97,13 +125,19 @@ def logical_to_spec(
                 if shape is not None:
                     size = math.prod(mesh_axis_sizes[a] for a in kept) * mesh_axis_sizes[axis]
                     if shape[dim] % size:
+                        for rest in wanted[k:]:
+                            if mesh_axis_sizes.get(rest, 1) > 1 and rest not in used:
+                                dropped.append(Fallback(dim, name, rest, f"{shape[dim]} is not divisible by {size} "
+                                                        f"({' x '.join(f'{a}={mesh_axis_sizes[a]}' for a in [*kept, axis])})"
+                                                        if rest == axis else
+                                                        f"follows {axis!r}, which does not divide {shape[dim]}"))
                         break
             kept.append(axis)
         used.update(kept)
         out.append(None if not kept else kept[0] if len(kept) == 1 else tuple(kept))
     while out and out[-1] is None:  # P('x', None) == P('x'); trailing Nones only add noise to reprs
         out.pop()
-    return PartitionSpec(*out)
+    return PartitionSpec(*out), dropped
 
 
 def _axis_sizes(mesh: Any) -> dict[str, int]:
@@ -141,6 +175,38 @@ def state_partition_specs(state: Any, mesh: Mesh | None = None, rules: Rules = D
             raise type(err)(f"variable with logical axes {names} and shape {shape}: {err}") from None
 
     return jax.tree.map(spec_of, state, is_leaf=_is_variable)
+
+
+@dataclasses.dataclass(frozen=True)
+class Replicated:
+    """One parameter kept whole along a dimension where the rules asked for sharding."""
+    name: str
+    shape: tuple[int, ...]
+    dim: int
+    logical: str
+    axis: str
+    why: str
+
+    def line(self) -> str:
+        return (f"{self.name} {list(self.shape)}: dim {self.dim} ({self.logical}) replicated instead of sharded "
+                f"on {self.axis!r}: {self.why}")
+
+
+def replication_report(state: Any, mesh: Mesh, rules: Rules = DEFAULT_RULES) -> list[Replicated]:
+    """Every variable of ``state`` (an nnx State, abstract or concrete) with a dimension that falls back to
+    replication on ``mesh``, named by its path; each (variable, dimension, axis) once."""
+    sizes = _axis_sizes(mesh)
+    leaves = jax.tree_util.tree_flatten_with_path(state, is_leaf=_is_variable)[0]
+    out = []
+    for path, var in leaves:
+        names = variable_logical_axes(var) if _is_variable(var) else None
+        if names is None:
+            continue
+        shape = tuple(var.get_value().shape)
+        name = "/".join(str(getattr(k, "key", getattr(k, "idx", getattr(k, "name", k)))) for k in path)
+        out += [Replicated(name, shape, f.dim, f.logical, f.axis, f.why)
+                for f in fallbacks(names, rules, mesh_axis_sizes=sizes, shape=shape)]
+    return out
 
 
 def state_shardings(state: Any, mesh: Mesh, rules: Rules = DEFAULT_RULES) -> Any:

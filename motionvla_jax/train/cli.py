@@ -32,6 +32,7 @@ def _own_flags(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
                    help="lower and compile the train step without allocating the model; print per-device memory "
                         "and FLOPs")
     p.add_argument("--devices", type=int, help="with --aot: number of devices of the abstract mesh (CPU host devices)")
+    p.add_argument("--hardware", help="with --aot: the roofline on h100xN, a100xN or v5p-N (train.roofline)")
     return p
 
 
@@ -194,6 +195,10 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.name and args.config:
         raise ValueError(f"name a preset ({args.name}) or a run file (--config {args.config}), not both")
+    if args.aot and args.hardware and not args.devices:  # the hardware's chip count is the mesh
+        from motionvla_jax.train.roofline import parse_hardware
+
+        args.devices = parse_hardware(args.hardware)[1]
     if args.aot:
         if not args.devices or args.devices < 1:
             raise ValueError("--aot needs --devices N (the size of the abstract mesh)")
@@ -206,7 +211,8 @@ def run(args: argparse.Namespace) -> int:
     if args.aot:
         from motionvla_jax.train.aot import aot_check
 
-        print("\n".join(aot_check(config, args.devices).lines()))
+        report = aot_check(config, args.devices)
+        print("\n".join(report.lines() + (report.plan(args.hardware) if args.hardware else [])))
         return 0
     if not args.workdir:
         raise ValueError("--workdir DIR is required (the run's config, metrics and checkpoints go there)")

@@ -38,6 +38,22 @@ class TargetsDroppedError(TrainConfigError):
     """A batch had more loss targets per row than ``max_targets``: training on it would be silently wrong."""
 
 
+def check_targets(batch, max_targets: int | None, step: int, stage: str) -> None:
+    """Refuses a host batch with a row of more loss targets than ``max_targets`` before the step that would
+    truncate its loss (counted as the step counts them: ``loss_mask[:, 1:]`` within each row's length)."""
+    if max_targets is None:
+        return
+    mask = np.asarray(batch.loss_mask)[:, 1:] & (np.arange(1, batch.loss_mask.shape[1])[None, :]
+                                                 < np.asarray(batch.lengths)[:, None])
+    counts = mask.sum(1)
+    if counts.max(initial=0) > max_targets:
+        row = int(np.argmax(counts))
+        raise TargetsDroppedError(
+            f"max_targets: the batch of step {step + 1} has a row (#{row} of this host's) with {int(counts[row])} "
+            f"loss targets, more than max_targets={max_targets} (prompts of data.stage={stage!r} are longer); "
+            f"refused before training on a truncated loss; raise --max-targets")
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainResult:
     workdir: str
@@ -394,6 +410,11 @@ def _train(config: TrainConfig, workdir_path: Path, mesh) -> TrainResult:
 
     trainer = Trainer(config, mesh, len(trainer_stats))
     trainer.set_statistics(trainer_stats)
+    if jax.process_index() == 0:  # weights the rules wanted sharded that the mesh cannot shard (parallel.rules)
+        from motionvla_jax.parallel.rules import replication_report
+
+        for item in replication_report(trainer.parts.trainable, mesh) + replication_report(trainer.parts.rest, mesh):
+            logger.warning("sharding: %s", item.line())
     iterator = iter(pipeline)
     mgr = ckpt.manager(workdir_path, keep=config.checkpoint.keep, async_save=config.checkpoint.async_save)
     from motionvla_jax.train import data_facts
@@ -427,6 +448,7 @@ def _train(config: TrainConfig, workdir_path: Path, mesh) -> TrainResult:
                 while step < config.steps:
                     with timer.waiting():
                         host_batch = next(iterator)
+                        check_targets(host_batch, config.max_targets, step, config.stage)
                         batch = to_global(host_batch, mesh)
                     trainable, opt_state, metrics = trainer.step_fn(
                         trainable, rest, opt_state, jnp.asarray(step, jnp.int32), batch, trainer.table)

@@ -1,7 +1,8 @@
-"""`motionvla sweep PATTERN --sizes 0.5b,1.5b,3b --launcher slurm|tpu|local --root DIR [--dry-run]`.
+"""`motionvla sweep PATTERN --sizes 0.5b,1.5b,3b [--values optim.lr=1e-5,3e-5] --launcher slurm|tpu|local --root DIR`.
 
-The same stage at several model sizes, one workdir per run (``ROOT/NAME``), through one of the launchers in
-``launch/``. ``PATTERN`` is a preset name with ``{size}`` (``{size}-finetune-libero_spatial``) or a shell pattern
+The same stage at several model sizes, and with ``--values PATH=V1,V2,...`` (repeatable: every combination) at
+several values of any config field, one workdir per run (``ROOT/NAME`` or ``ROOT/NAME/PATH=V``), through one of the
+launchers in ``launch/``; ``--slurm-args`` adds sbatch options (a CPU cluster: ``--gpus-per-node=0``). ``PATTERN`` is a preset name with ``{size}`` (``{size}-finetune-libero_spatial``) or a shell pattern
 (``*-pretrain-oxe7``). Every run's config is resolved and validated before anything is submitted, so a typo fails
 the whole sweep at once. ``--dry-run`` prints the commands instead of running them.
 """
@@ -9,6 +10,7 @@ the whole sweep at once. ``--dry-run`` prints the commands instead of running th
 from __future__ import annotations
 
 import argparse
+import itertools
 import shlex
 import subprocess
 import sys
@@ -27,6 +29,9 @@ def _add_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--processes", type=int, default=1, help="local: processes per run (default 1)")
     p.add_argument("--tpu", help="tpu: the TPU VM name")
     p.add_argument("--zone", help="tpu: the TPU VM zone")
+    p.add_argument("--values", action="append", default=[], metavar="PATH=V1,V2",
+                   help="sweep a config field too (repeatable: every combination), e.g. optim.lr=1e-5,3e-5")
+    p.add_argument("--slurm-args", default="", help="slurm: more sbatch options, e.g. '--time=10 --gpus-per-node=0'")
     p.add_argument("--dry-run", action="store_true", help="print the launch commands, submit nothing")
 
 
@@ -46,7 +51,9 @@ def _parse(args: argparse.Namespace) -> tuple[argparse.Namespace, list[str]]:
     _add_flags(inner)
     own, rest = inner.parse_known_args([a for a in args.overrides if a != "--"])
     for key, value in vars(own).items():
-        if getattr(args, key, None) in (None, False, inner.get_default(key)):
+        if key == "values":
+            args.values = list(getattr(args, "values", None) or []) + list(value or [])
+        elif getattr(args, key, None) in (None, False, inner.get_default(key)):
             setattr(args, key, value)
     if not args.root:
         raise ValueError("sweep: --root DIR is required (each run's workdir is ROOT/NAME)")
@@ -70,6 +77,26 @@ def run_names(pattern: str, sizes: list[str]) -> list[str]:
     return names
 
 
+def value_grid(specs: list[str]) -> list[tuple[tuple[str, str], ...]]:
+    """Every combination of ``PATH=V1,V2`` specs as ((path, value), ...) tuples; one empty tuple without specs."""
+    axes = []
+    for spec in specs:
+        path, eq, values = spec.partition("=")
+        choices = [v.strip() for v in values.split(",") if v.strip()]
+        if not eq or not path.strip() or not choices:
+            raise ValueError(f"--values {spec!r}: expected PATH=V1,V2,... (e.g. optim.lr=1e-5,3e-5)")
+        path = path.strip().removeprefix("--")
+        if any(path == other for other, _ in axes):
+            raise ValueError(f"--values: {path} given twice")
+        axes.append((path, choices))
+    return [tuple(zip([p for p, _ in axes], combo)) for combo in itertools.product(*[c for _, c in axes])]
+
+
+def run_dir(root: Path, name: str, point: tuple[tuple[str, str], ...]) -> Path:
+    """``ROOT/NAME``, or ``ROOT/NAME/PATH=V[,PATH=V]`` for one point of a ``--values`` grid."""
+    return root / name / ",".join(f"{p}={v}" for p, v in point) if point else root / name
+
+
 def launch_command(name: str, workdir: Path, args: argparse.Namespace, overrides: list[str]) -> list[str]:
     train = ["train", name, "--workdir", str(workdir)]
     if args.data_dir:
@@ -77,7 +104,7 @@ def launch_command(name: str, workdir: Path, args: argparse.Namespace, overrides
     train += overrides
     if args.launcher == "slurm":
         return ["sbatch", f"--job-name={name}", f"--nodes={args.nodes}", f"--output={workdir}/slurm-%j.out",
-                str(LAUNCH_DIR / "slurm.sbatch"), *train]
+                *shlex.split(args.slurm_args or ""), str(LAUNCH_DIR / "slurm.sbatch"), *train]
     if args.launcher == "tpu":
         if not args.tpu or not args.zone:
             raise ValueError("--launcher tpu needs --tpu NAME and --zone ZONE")
@@ -94,16 +121,19 @@ def run(args: argparse.Namespace) -> int:
     root = Path(args.root)
     commands = []
     for name in names:
-        expanded = tyro_args(argparse.Namespace(overrides=overrides))
-        config = resolve(name, expanded)  # validated now, before anything is submitted
-        commands.append((config.name, launch_command(name, root / name, args, overrides)))
-    for name, command in commands:
-        print(f"# {name}\n{shlex.join(command)}")
+        for point in value_grid(args.values):
+            run_overrides = overrides + [token for path, value in point for token in (f"--{path}", value)]
+            expanded = tyro_args(argparse.Namespace(overrides=run_overrides))
+            resolve(name, expanded)  # validated now, before anything is submitted
+            workdir = run_dir(root, name, point)
+            commands.append((workdir, launch_command(name, workdir, args, run_overrides)))
+    for workdir, command in commands:
+        print(f"# {workdir}\n{shlex.join(command)}")
     if args.dry_run:
         return 0
-    for name, command in commands:
-        (root / name).mkdir(parents=True, exist_ok=True)
+    for workdir, command in commands:
+        workdir.mkdir(parents=True, exist_ok=True)
         result = subprocess.run(command)
         if result.returncode:
-            raise ValueError(f"sweep: launching {name} failed with exit code {result.returncode}")
+            raise ValueError(f"sweep: launching {workdir} failed with exit code {result.returncode}")
     return 0
