@@ -373,12 +373,7 @@ def absorb_short_runs(words: np.ndarray, min_run: int) -> None:
     at least min_run before them if that one moves (has a word), else of the nearest such run after them if that
     one moves; otherwise they stay. Runs and their neighbours are those of the input (one pass, no cascade)."""
     total = words.shape[1]
-    # Each column's five words {-1, 0, 1} as one balanced-ternary int8 (-121 .. 121): one row to compare.
-    key = words[4] * np.int8(81)
-    for i, weight in ((3, 27), (2, 9), (1, 3)):
-        key += words[i] * np.int8(weight)
-    key += words[0]
-    starts = np.flatnonzero(key[1:] != key[:-1])
+    starts = np.flatnonzero(np.any(words[:, 1:] != words[:, :-1], axis=0))
     starts += 1
     starts = np.concatenate([[0], starts])
     runs = len(starts)
@@ -387,7 +382,7 @@ def absorb_short_runs(words: np.ndarray, min_run: int) -> None:
     if long.all():
         return
     index = np.arange(runs)
-    moving = (key[starts] != 0) & long
+    moving = np.any(words[:, starts] != 0, axis=0) & long
     before = np.maximum.accumulate(np.where(long, index, -1))  # the nearest long run at or before each run
     after = np.minimum.accumulate(np.where(long, index, runs)[::-1])[::-1]  # at or after
     source = index.copy()
