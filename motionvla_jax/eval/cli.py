@@ -47,6 +47,19 @@ def register(subparsers) -> None:
     sim.add_argument("--episodes", type=int, default=24, help="object configurations per task (default 24)")
     sim.set_defaults(func=_run_simpler)
 
+    vlm = commands.add_parser("vlm", help="a VLM-stage checkpoint: loss and token accuracy on held-out LLaVA "
+                                          "conversations, and its answers to a few images")
+    vlm.add_argument("--checkpoint", required=True, metavar="DIR", help="a VLM-stage training workdir or step dir")
+    vlm.add_argument("--data-dir", required=True, help="the conversations' root (as the run's --data-dir)")
+    vlm.add_argument("--annotations", default=None, help="conversation JSON (default: the run's vlm.annotations)")
+    vlm.add_argument("--image-dir", default=None, help="image root (default: the run's vlm.image_dir)")
+    vlm.add_argument("--held-out", type=int, default=None, help="last N conversations form 'val' (default: the run's)")
+    vlm.add_argument("--split", default="val", help="val (the held-out conversations) or train")
+    vlm.add_argument("--batch-size", type=int, default=8)
+    vlm.add_argument("--show", type=int, default=3, help="conversations whose answer is generated and printed")
+    vlm.add_argument("--max-new-tokens", type=int, default=32)
+    vlm.set_defaults(func=_run_vlm)
+
     tab = commands.add_parser("table", help="combine results.json files into the paper's table layout")
     tab.add_argument("results", nargs="+", metavar="RESULTS.json")
     tab.add_argument("--labels", nargs="+", default=None, help="row labels (default: each run's label)")
@@ -212,3 +225,21 @@ def _run_table(args) -> int:
 
 if __name__ == "__main__":  # pragma: no cover
     sys.exit("use `motionvla eval ...`")
+
+
+def _run_vlm(args) -> int:
+    import json
+
+    from motionvla_jax.eval.vlm import evaluate
+
+    result = evaluate(args.checkpoint, data_dir=args.data_dir, annotations=args.annotations,
+                      image_dir=args.image_dir, held_out=args.held_out, split=args.split, batch_size=args.batch_size,
+                      show=args.show, max_new_tokens=args.max_new_tokens)
+    print(f"vlm {result['checkpoint']} split {result['split']}: loss {result['loss']:.4f}, token accuracy "
+          f"{result['token_accuracy']:.3f} over {result['num_targets']} targets in {result['conversations']} "
+          f"conversations ({result['skipped']} skipped)")
+    for sample in result["samples"]:
+        print(f"  [{sample['index']}] {sample['question']!r} -> {sample['answer']!r} (reference {sample['reference']!r})")
+    print(json.dumps(result))
+    return 0
+

@@ -127,6 +127,18 @@ class PromptBuilder:
             turns.append(self._turn("assistant", action_ids, train_content=True, train_end=True))
         return Prompt(np.concatenate([t.ids for t in turns]), np.concatenate([t.loss_mask for t in turns]))
 
+    def chat(self, turns: list[tuple[str, str]], *, train_roles: tuple[str, ...] = ("assistant",)) -> Prompt:
+        """A plain conversation (the VLM stage's LLaVA data) in the same chat layout: the system turn, then
+        ``(role, text)`` turns with role ``user`` or ``assistant``; the content and ``<|im_end|>`` of the
+        ``train_roles`` turns are the targets."""
+        parts = [self.system_turn]
+        for role, text in turns:
+            if role not in ("user", "assistant"):
+                raise PromptError(f"chat turn role must be 'user' or 'assistant', got {role!r}")
+            train = role in train_roles
+            parts.append(self._turn(role, self._text(text), train_content=train, train_end=train))
+        return Prompt(np.concatenate([t.ids for t in parts]), np.concatenate([t.loss_mask for t in parts]))
+
     def for_inference(self, instruction: str, stage: Stage = "finetune") -> np.ndarray:
         """Prompt ids up to and including the header the model continues from: ``<|im_start|>motion\\n``, or
         ``<|im_start|>assistant\\n`` for the ``action_only`` baseline."""

@@ -14,6 +14,7 @@ import os
 import re
 from typing import Any, Literal
 
+from motionvla_jax.data.conversation_config import ConversationConfig
 from motionvla_jax.data.pipeline_config import PipelineConfig
 from motionvla_jax.models.vla import VLAConfig
 
@@ -306,6 +307,9 @@ class TrainConfig:
     eval: EvalConfig = EvalConfig()
     init: InitConfig = InitConfig()
     lora: LoraConfig = LoraConfig()
+    # The VLM stage: LLaVA conversations (data.llava) instead of robot episodes; data.* still sets the root
+    # (data_dir), seq_len, image_size, batch, seed and tokenizer. vlm.annotations None = the robot data.
+    vlm: ConversationConfig = ConversationConfig()
 
     def __post_init__(self):
         if not self.name or not re.fullmatch(r"[A-Za-z0-9_.+-]+", self.name):
@@ -313,7 +317,7 @@ class TrainConfig:
         parts = (("model", VLAConfig), ("data", PipelineConfig), ("optim", OptimConfig), ("mesh", MeshConfig),
                  ("checkpoint", CheckpointConfig), ("log", LogConfig), ("eval", EvalConfig), ("init", InitConfig),
                  ("lora", LoraConfig))
-        for field, kind in parts:
+        for field, kind in parts + (("vlm", ConversationConfig),):
             if not isinstance(getattr(self, field), kind):
                 _fail(field, f"must be a {kind.__name__}, got {type(getattr(self, field)).__name__}")
         _refuse_non_finite(self, "")  # every float of every sub-config (optim.lr inf, data.weights, ...)

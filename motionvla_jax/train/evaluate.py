@@ -21,14 +21,14 @@ class HeldOutEvaluator:
     """Token loss, motion and action accuracy, and de-normalized action L1 on the held-out split."""
 
     def __init__(self, config: TrainConfig, datasets: Sequence[str]):
-        from motionvla_jax.data.pipeline import build_pipeline
+        from motionvla_jax.data.llava import open_pipeline
 
         self.config = config
 
         data = dataclasses.replace(data_config(config), datasets=tuple(datasets), split=config.eval.split,
                                    augment=False, shuffle=False, num_epochs=None)
         try:
-            self.pipeline = build_pipeline(data)
+            self.pipeline = open_pipeline(data, config.vlm)
         except (ValueError, FileNotFoundError) as err:
             raise TrainConfigError(f"eval.split: the held-out split {config.eval.split!r} cannot be read ({err}); "
                                    f"set --eval.split or --eval.every 0") from None

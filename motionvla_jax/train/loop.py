@@ -403,7 +403,7 @@ def _train(config: TrainConfig, workdir_path: Path, mesh) -> TrainResult:
             raise output_error(workdir_path, err) from None
 
     data_run = reuse_statistics(config, workdir_path)  # the config whose data pipelines this run reads
-    pipeline = build_pipeline(data_config(data_run))
+    pipeline = open_pipeline(data_config(data_run), config.vlm)  # robot episodes, or the VLM stage's conversations
     statistics = pipeline.statistics
     trainer_stats = [statistics[name]["action"] for name in pipeline.datasets]
     evaluator = HeldOutEvaluator(data_run, pipeline.datasets) if config.eval.every else None
@@ -419,7 +419,8 @@ def _train(config: TrainConfig, workdir_path: Path, mesh) -> TrainResult:
     mgr = ckpt.manager(workdir_path, keep=config.checkpoint.keep, async_save=config.checkpoint.async_save)
     from motionvla_jax.train import data_facts
 
-    assets = ckpt.assets_dict(config, statistics, tokenizer_facts(config), data_facts.record(config))
+    observation = None if config.vlm.enabled else data_facts.record(config)  # conversations have no camera
+    assets = ckpt.assets_dict(config, statistics, tokenizer_facts(config), observation)
     start = 0
     if mgr.latest_step() is not None:
         start, restored = ckpt.restore(mgr, params_target=None if trainer.lora else trainer.params_target(),

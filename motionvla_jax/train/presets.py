@@ -114,6 +114,42 @@ def _lora(config: TrainConfig, size: str) -> TrainConfig:
                           optim=dataclasses.replace(config.optim, lr=LORA_LR))
 
 
+# The VLM stage before the VLA (Prismatic's two-stage recipe, prism-dinosiglip-224px, which MiniVLA's Qwen2.5 VLM
+# follows): `align` trains the projector alone on the caption set (LLaVA's blip_laion_cc_sbu_558k: 1 epoch, batch
+# 256, lr 1e-3), `finetune` the projector and the LLM on llava_v1_5_mix665k (1 epoch, batch 128, lr 2e-5); both
+# AdamW, warmup 3% then cosine, clipping 1.0, the towers frozen, text up to 2048 tokens. A VLA preset starts from the
+# result with --init.kind checkpoint --init.checkpoint VLM_WORKDIR (or from an imported Prismatic VLM).
+VLM_STAGES = {  # stage -> (conversation file, examples, batch, lr, frozen parameter paths besides the towers)
+    "align": ("blip_laion_cc_sbu_558k.json", 558_128, 256, 1e-3, (r"^llm\.",)),
+    "finetune": ("llava_v1_5_mix665k.json", 665_298, 128, 2e-5, ()),
+}
+VLM_SEQ_LEN = 2048
+
+
+def _vlm(size: str, stage: str) -> TrainConfig:
+    """``{size}-vlm-{stage}``: one epoch of the stage's LLaVA file; the tiny one runs the same path on a CPU."""
+    from motionvla_jax.data.conversation_config import ConversationConfig
+
+    annotations, examples, batch, lr, frozen = VLM_STAGES[stage]
+    tiny = size == "tiny"
+    model = _model(size).replace(freeze="vision")  # towers frozen in both stages, as Prismatic's freeze_backbones
+    data = PipelineConfig(datasets=(annotations.removesuffix(".json"),), data_dir="", stage="action_only",
+                          seq_len=96 if tiny else VLM_SEQ_LEN, image_size=model.dino.image_size, augment=False,
+                          log_every_s=600.0 if tiny else 60.0)
+    steps = 20 if tiny else -(-examples // batch)
+    common = dict(name=f"{size}-vlm-{stage}", model=model, data=data, vlm=ConversationConfig(annotations=annotations),
+                  mesh=MeshConfig(data=1, fsdp=-1, model=1))
+    if tiny:
+        return TrainConfig(**common, steps=steps, batch_size=8, max_targets=48,
+                           optim=OptimConfig(lr=1e-2 if stage == "align" else 3e-3, warmup_steps=1, freeze=frozen),
+                           checkpoint=CheckpointConfig(every=10, keep=2), log=LogConfig(every=1), eval=EvalConfig())
+    return TrainConfig(**common, steps=steps, batch_size=batch, max_targets=1536,
+                       micro_batch_per_device=8 if size != "3b" else 4,
+                       optim=OptimConfig(lr=lr, schedule="cosine", warmup_steps=max(1, round(0.03 * steps)),
+                                         clip_norm=1.0, freeze=frozen),
+                       checkpoint=CheckpointConfig(every=1000, keep=3), log=LogConfig(every=10), eval=EvalConfig())
+
+
 def _registry() -> dict[str, TrainConfig]:
     configs: dict[str, TrainConfig] = {}
     for size in SIZES:
@@ -126,6 +162,9 @@ def _registry() -> dict[str, TrainConfig]:
                     configs[twin.name] = twin
         raw = _build(size, "pretrain", "oxe7", raw_motion=True)
         configs[raw.name] = raw
+        for stage in VLM_STAGES:
+            vlm = _vlm(size, stage)
+            configs[vlm.name] = vlm
     return configs
 
 
