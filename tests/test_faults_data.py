@@ -285,6 +285,23 @@ def test_export_hf_refuses_non_finite_params_naming_the_parameter(converted, tmp
     assert not (tmp_path / "out" / "config.json").exists()
 
 
+@pytest.mark.parametrize("number", ["NaN", "Infinity", "-Infinity", "1e999"])
+def test_non_finite_numbers_in_model_configs_are_refused_naming_the_file(hf_dir, converted, tmp_path, capsys,
+                                                                         number):
+    bad_hf = tmp_path / "hf"
+    shutil.copytree(hf_dir, bad_hf)
+    text = (bad_hf / "config.json").read_text()
+    (bad_hf / "config.json").write_text(re.sub(r'"rope_theta": [0-9.e+]+', f'"rope_theta": {number}', text))
+    one_line_error(capsys, "convert", "import-hf", bad_hf, "--out", tmp_path / "out",
+                   names=(str(bad_hf / "config.json"), f"holds {number}, not a finite number"))
+    ckpt = tmp_path / "ckpt"
+    shutil.copytree(converted, ckpt)
+    meta = ckpt / "model_config.json"
+    meta.write_text(re.sub(r'"eps": [0-9.e+-]+', f'"eps": {number}', meta.read_text()))
+    one_line_error(capsys, "convert", "export-hf", ckpt, "--out", tmp_path / "exported",
+                   names=(str(meta), f"holds {number}"))
+
+
 def _damage(path: Path, how: str) -> None:
     if how == "truncate":
         path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])

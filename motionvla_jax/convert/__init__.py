@@ -103,13 +103,33 @@ def save_converted(out_dir: str | os.PathLike, kind: str, config: Any, state: An
     return out_dir
 
 
-def read_converted_config(config_path: str) -> dict:
-    """``model_config.json`` of a converted checkpoint: an object with ``kind`` and ``config``; else one
-    ``ValueError`` naming the file."""
-    from motionvla_jax.atomic import read_json
+def read_finite_json(path: str | os.PathLike):
+    """A model config JSON file; invalid JSON, ``NaN``, ``Infinity`` and numbers beyond float range (``1e999``) are
+    one ``ValueError`` naming the file: a ``rope_theta`` or an ``eps`` of inf passes ``> 0`` and would convert (or
+    load) silently wrong."""
+    import math
 
-    meta = read_json(config_path)
-    if not isinstance(meta.get("config"), dict) or "kind" not in meta:
+    def non_finite(token: str):
+        raise ValueError(f"{path}: holds {token}, not a finite number (no model setting can be NaN or infinite)")
+
+    def finite(token: str) -> float:
+        value = float(token)
+        return value if math.isfinite(value) else non_finite(token)
+
+    try:
+        with open(path, encoding="utf-8") as fh:
+            return json.load(fh, parse_constant=non_finite, parse_float=finite)
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: not valid JSON ({err})") from None
+    except IsADirectoryError:
+        raise ValueError(f"{path}: is a directory, not a JSON file") from None
+
+
+def read_converted_config(config_path: str) -> dict:
+    """``model_config.json`` of a converted checkpoint: an object with ``kind`` and ``config``, numbers finite;
+    else one ``ValueError`` naming the file."""
+    meta = read_finite_json(config_path)
+    if not isinstance(meta, dict) or not isinstance(meta.get("config"), dict) or "kind" not in meta:
         raise ValueError(f"{config_path}: expected an object with 'kind' and 'config' (written by import-hf)")
     return meta
 

@@ -103,14 +103,13 @@ def config_to_hf(cfg: QwenConfig) -> dict:
 
 
 def read_hf_config(hf_dir: str | os.PathLike) -> dict:
+    """An HF ``config.json`` (every kind's), NaN and infinite numbers refused (``read_finite_json``)."""
+    from motionvla_jax.convert import read_finite_json
+
     path = os.path.join(os.fspath(hf_dir), "config.json")
     if not os.path.exists(path):
         raise FileNotFoundError(f"{path} not found")
-    with open(path) as fh:
-        try:
-            return json.load(fh)
-        except json.JSONDecodeError as err:
-            raise ValueError(f"{path}: not valid JSON ({err})") from None
+    return read_finite_json(path)
 
 
 def weight_rules(cfg: QwenConfig) -> list[Rule]:
