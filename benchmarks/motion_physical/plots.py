@@ -18,7 +18,7 @@ import bench  # noqa: E402
 from motionvla_jax.motion import default_config  # noqa: E402
 from motionvla_jax.motion.plot import plot_episode  # noqa: E402
 
-EPISODES = (("phone", 0), ("keyboard", 1), ("contact", 2))
+EPISODES = (("phone", 0), ("keyboard", 1), ("contact", 2), ("human", 0))
 
 
 def shrink(path: Path, scale: float = 0.7, colours: int = 48) -> Path:
