@@ -99,8 +99,9 @@ def _synthetic_actions(seed: int, fps: float = 10.0) -> np.ndarray:
 @settings(max_examples=25, deadline=None)
 @given(st.integers(0, 10_000), st.lists(st.floats(-3, 3), min_size=6, max_size=6),
        st.sampled_from(["forward", "backward"]), st.booleans(), st.sampled_from(["group", "scale"]),
-       st.sampled_from([0.0, 1.0]))
-def test_scaling_the_pose_leaves_every_label_unchanged(seed, log_scale, direction, random_walk, normalization, drift):
+       st.sampled_from([0.0, 1.0]), st.sampled_from([0.0, 0.3]), st.booleans())
+def test_scaling_the_pose_leaves_every_label_unchanged(seed, log_scale, direction, random_walk, normalization, drift,
+                                                       min_segment, rotation):
     # "scale" normalizes each dimension on its own: any dimension may be rescaled. "group" (the default) keeps the
     # geometry of the position and of the rotation: x, y, z share one factor and roll, pitch, yaw another.
     rng = np.random.default_rng(seed)
@@ -109,7 +110,9 @@ def test_scaling_the_pose_leaves_every_label_unchanged(seed, log_scale, directio
     scaled = actions.copy()
     factors = np.asarray(log_scale) if normalization == "scale" else np.repeat([log_scale[0], log_scale[3]], 3)
     scaled[:, :6] *= 10.0 ** factors
-    config = AdaptiveConfig(direction=direction, normalization=normalization, drift_s=drift)  # drift: relative gate
+    config = AdaptiveConfig(direction=direction, normalization=normalization, drift_s=drift,  # drift: relative gate
+                            min_segment_s=min_segment,
+                            rotation_config=AdaptiveConfig(normalization=normalization) if rotation else None)
     want = label(actions, FPS, *action_stats(actions), config=config)
     got = label(scaled, FPS, *action_stats(scaled), config=config)
     np.testing.assert_array_equal(got, want)
