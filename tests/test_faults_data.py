@@ -183,6 +183,21 @@ def test_swapped_bounds_are_refused_by_inspect_and_never_normalized_with(ar_root
         normalize.unnormalize_actions(np.zeros(7, np.float32), {**_entry()["action"], "q99": [0.5, math.nan] + [1] * 5})
 
 
+def test_state_statistics_of_another_width_name_dataset_episode_step_and_field(tmp_path):
+    from motionvla_jax.data import errors, pipeline
+
+    libero = "libero_spatial_no_noops"  # records an 8-value proprio state
+    fixtures.write_fixture(libero, tmp_path, num_episodes=1, seed=2, num_steps=(5, 5))
+    entry = {**_entry(), "state": {k: v[:6] for k, v in _entry()["state"].items()}}
+    path = _write(tmp_path / "six.json", {libero: entry})
+    config = pipeline.PipelineConfig(datasets=(libero,), data_dir=str(tmp_path), stage="finetune", image_size=28,
+                                     seq_len=112, batch_size=1, augment=False, shuffle=False, state=True,
+                                     strict=True, statistics_path=str(path))
+    with pytest.raises(errors.ShapeError, match=rf"dataset '{libero}', episode 0, step 0, field 'proprio': the "
+                                                r"proprio vector has 8 values, the dataset's 'state' statistics 6"):
+        next(iter(pipeline.build_pipeline(config, process_index=0, process_count=1)))
+
+
 def test_a_cache_with_swapped_bounds_is_recomputed_not_used(ar_root, tmp_path, capsys):
     dataset = _copy(ar_root, tmp_path, "cache")
     assert run_cli(capsys, "data", "stats", NAME, "--data-dir", tmp_path / "cache")[0] == 0

@@ -194,6 +194,10 @@ class SampleLoader(grain.transforms.RandomMap):
             if loaded.proprio is None:
                 raise errors.MissingFieldError("the config uses a proprio state but the episode has none",
                                                dataset=plan.name, episode=episode, step=step, field="proprio")
+            width, expected = loaded.proprio.shape[-1], len(plan.state_statistics["q01"])
+            if width != expected:  # else a bare shape ValueError from the normalization, naming nothing
+                raise errors.ShapeError(f"the proprio vector has {width} values, the dataset's 'state' statistics "
+                                        f"{expected}", dataset=plan.name, episode=episode, step=step, field="proprio")
             state = normalize_actions(loaded.proprio[step], plan.state_statistics)
         image = load_image(loaded, step, config.image_size)  # after the cheap checks: decoding costs the most
         augment = config.augment and rng is not None
