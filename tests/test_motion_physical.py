@@ -239,6 +239,18 @@ def test_rotation_config_gives_the_tilt_and_rotate_words():
     assert not np.array_equal(own[:, 3:5], other[:, 3:5])  # the two configs do label rotation differently here
     with pytest.raises(ValueError, match="rotation_config must be None or an AdaptiveConfig"):
         AdaptiveConfig(rotation_config=replace(STATE_CONFIG, rotation_config=AdaptiveConfig()))
+    # A saved config (JSON, through the one decoder) comes back equal, its nested rotation config included.
+    import dataclasses
+    import json
+
+    from motionvla_jax.config_io import from_dict
+    from motionvla_jax.data.pipeline_config import MotionLabeler
+
+    no_euler = default_config("states", euler=False)
+    saved = json.loads(json.dumps(dataclasses.asdict(MotionLabeler(config=no_euler))))
+    assert from_dict(MotionLabeler, saved).config == no_euler
+    with pytest.raises(ValueError, match=r"rotation_config: unknown field\(s\) \['bogus'\]"):
+        AdaptiveConfig(rotation_config={"bogus": 1})
 
 
 def _physical_modules():

@@ -10,7 +10,7 @@ reported on its held-back split by `benchmarks/motion_quality.py` (numbers and r
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from typing import Literal
 
 Direction = Literal["forward", "backward"]
@@ -164,6 +164,11 @@ class AdaptiveConfig:
         _check(math.isfinite(self.min_segment_s) and self.min_segment_s >= 0, name,
                f"min_segment_s must be >= 0 seconds, got {self.min_segment_s!r}")
         rot = self.rotation_config
+        if isinstance(rot, dict):  # as JSON gives it (a saved config): lists become tuples
+            unknown = sorted(set(rot) - {f.name for f in fields(AdaptiveConfig)})
+            _check(not unknown, name, f"rotation_config: unknown field(s) {unknown}")
+            rot = AdaptiveConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in rot.items()})
+            object.__setattr__(self, "rotation_config", rot)
         _check(rot is None or (isinstance(rot, AdaptiveConfig) and rot.rotation_config is None), name,
                f"rotation_config must be None or an AdaptiveConfig without a rotation_config of its own, got {rot!r}")
 
