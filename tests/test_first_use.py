@@ -17,9 +17,7 @@ import pytest
 
 from motionvla_jax import cli
 from motionvla_jax.cli_errors import dotted_flags, unknown_flag_line
-from motionvla_jax.data import declared, fixtures, registry, stats
-
-ROOT = Path(__file__).resolve().parents[1]
+from motionvla_jax.data import declared, fixtures, registry, skips, stats
 
 # Lines the first-use run showed, none of which a user can act on.
 NOISE = ("PyTorch was not found", "Given directory is read only", "CheckpointManagerOptions.read_only",
@@ -163,6 +161,18 @@ def test_declarations_name_their_unused_dimensions():
     assert declared.parse(no_rotation, "arm.json").unused_action_dims == (3, 4, 5)
     with pytest.raises(declared.DeclarationError, match=r"arm.json: unused_action_dims: .* got \['gripper'\]"):
         declared.parse({**base, "unused_action_dims": ["gripper"]}, "arm.json")
+
+
+def test_skips_no_log_has_said_are_logged_at_exit_and_only_then(caplog):
+    counter = skips.SkipCounter(["first_use_a"])
+    counter.add("first_use_a", "non_finite", 2)
+    restored = skips.SkipCounter(["first_use_b"])
+    restored.load_state({"first_use_b/empty_episode": 5})  # logged by the run that counted them
+    with caplog.at_level("INFO", logger="motionvla_jax.data.skips"):
+        skips._log_unlogged_counts()  # what atexit runs, before the interpreter's teardown
+        skips._log_unlogged_counts()
+    said = [r.getMessage() for r in caplog.records if "first_use_" in r.getMessage()]
+    assert said == ["data pipeline: skipped 2 records/episodes (first_use_a: non_finite=2)"]
 
 
 def test_a_failed_restore_leaves_no_closed_loop_callbacks(tmp_path):
