@@ -99,3 +99,7 @@ def test_max_targets_overflow_is_refused_before_the_step():
     with pytest.raises(TargetsDroppedError, match=r"batch of step 4 has a row \(#1 .*\) with 5 loss targets, more "
                                                   r"than max_targets=4"):
         check_targets(Rows, 4, step=3, stage="finetune")
+
+
+def test_weight_traffic_counts_reads_per_micro_batch_and_the_sharded_update():
+    assert R.weight_traffic(1000, 8, 4) == 4 * 3 * 1000 * 2 + 28 * 1000 / 8

@@ -69,18 +69,19 @@ class AotReport:
             raise TrainConfigError(f"--hardware {hardware} has {chips} chips; the step was compiled for "
                                    f"{self.devices} devices (give --devices {chips} or leave --devices out)")
         per_device = self.flops_per_step / self.devices
-        # XLA counts the scanned layer body once, for FLOPs and bytes alike: scale its bytes by the FLOPs it missed.
-        scale = per_device / self.xla_flops_per_device if self.xla_flops_per_device else 1.0
-        memory = (self.xla_bytes_per_device or 0.0) * max(scale, 1.0)
+        counted = self.xla_bytes_per_device or 0.0  # XLA counts each loop body (layers, micro-batches) once
+        weights = R.weight_traffic(self.params, self.devices, self.grad_accum)
+        memory = max(counted, weights)
         roof = R.roofline(chip, chips, model_flops=self.flops_per_step, bytes_per_device=memory,
                           collectives=self.collectives or {})
         sent = ", ".join(f"{k} {v / 1e9:.2f} GB" for k, v in (self.collectives or {}).items() if v)
         lines = [f"roofline on {roof.hardware} ({chip.source}: {chip.bf16_flops / 1e12:.0f} TFLOP/s bf16 dense, "
                  f"HBM {chip.hbm_bytes_per_s / 1e12:.2f} TB/s, link {chip.link_bytes_per_s / 1e9:.0f} GB/s "
                  f"bidirectional per chip)",
-                 f"  compute {roof.compute_s * 1e3:.1f} ms ({per_device:.3e} FLOPs per chip), memory "
-                 f"{roof.memory_s * 1e3:.1f} ms ({memory / 1e9:.1f} GB per chip, XLA's bytes x {scale:.1f} for the "
-                 f"scanned layers), network {roof.network_s * 1e3:.1f} ms ({sent or 'no collectives'} sent per chip)",
+                 f"  compute {roof.compute_s * 1e3:.1f} ms ({per_device:.3e} FLOPs per chip, analytic), memory "
+                 f"{roof.memory_s * 1e3:.1f} ms ({memory / 1e9:.1f} GB per chip: the larger of XLA's "
+                 f"{counted / 1e9:.1f} GB, loop bodies once, and the weights' traffic {weights / 1e9:.1f} GB)",
+                 f"  network {roof.network_s * 1e3:.1f} ms ({sent or 'no collectives'} sent per chip, loops unrolled)",
                  f"  step {roof.step_s * 1e3:.1f} ms (max(compute, memory) + network, no overlap), {roof.bound}-bound, "
                  f"expected MFU {roof.mfu:.1%}",
                  f"  the paper's runs on {roof.hardware} at {roof.mfu:.1%} MFU:"]

@@ -32,7 +32,8 @@ def _own_flags(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
                    help="lower and compile the train step without allocating the model; print per-device memory "
                         "and FLOPs")
     p.add_argument("--devices", type=int, help="with --aot: number of devices of the abstract mesh (CPU host devices)")
-    p.add_argument("--hardware", help="with --aot: the roofline on h100xN, a100xN or v5p-N (train.roofline)")
+    p.add_argument("--hardware", help="with --aot: the roofline on h100xN, a100xN or v5p-N, or several of the same "
+                                      "chip count, comma-separated (train.roofline)")
     return p
 
 
@@ -198,7 +199,7 @@ def run(args: argparse.Namespace) -> int:
     if args.aot and args.hardware and not args.devices:  # the hardware's chip count is the mesh
         from motionvla_jax.train.roofline import parse_hardware
 
-        args.devices = parse_hardware(args.hardware)[1]
+        args.devices = parse_hardware(args.hardware.split(",")[0])[1]
     if args.aot:
         if not args.devices or args.devices < 1:
             raise ValueError("--aot needs --devices N (the size of the abstract mesh)")
@@ -212,7 +213,8 @@ def run(args: argparse.Namespace) -> int:
         from motionvla_jax.train.aot import aot_check
 
         report = aot_check(config, args.devices)
-        print("\n".join(report.lines() + (report.plan(args.hardware) if args.hardware else [])))
+        plans = [line for hardware in (args.hardware or "").split(",") if hardware for line in report.plan(hardware)]
+        print("\n".join(report.lines() + plans))
         return 0
     if not args.workdir:
         raise ValueError("--workdir DIR is required (the run's config, metrics and checkpoints go there)")

@@ -12,10 +12,10 @@ accelerator would run. From them and the step's FLOPs and bytes:
 - step time     = max(compute, memory) + network (nothing overlapped: an upper bound on the time, so the MFU is a
   lower bound), MFU = the model's FLOPs / (step time x peak).
 
-Two corrections to XLA's own numbers, both said in the report: its cost analysis counts a scanned loop body once
-(the layer stack is one ``scan``), so FLOPs are the analytic count (``train.flops``) and bytes are XLA's scaled by
-the same ratio; collectives inside a ``while`` loop are multiplied by its known trip count, read from the compiled
-program. Peak figures are the vendors' published numbers (``HARDWARE``); docs/training.md lists them with sources.
+XLA's cost analysis counts each loop body once (the layer stack is one ``scan``, the micro-batches another loop),
+so FLOPs are the analytic count (``train.flops``) and the bytes are the larger of XLA's count and the weights' own
+traffic (``weight_traffic``), both lower bounds (activations are left out of the second); collectives inside a
+``while`` loop are multiplied by its known trip count, read from the compiled program. Peak figures are the vendors' published numbers (``HARDWARE``); docs/training.md lists them with sources.
 """
 
 from __future__ import annotations
@@ -198,6 +198,13 @@ def roofline(chip: Chip, chips: int, *, model_flops: float, bytes_per_device: fl
     return Roofline(hardware=f"{chips} x {chip.name}", chips=chips, compute_s=model_flops / chips / chip.bf16_flops,
                     memory_s=bytes_per_device / chip.hbm_bytes_per_s, network_s=sum(collectives.values()) / link,
                     model_flops=model_flops, peak_flops=chip.bf16_flops * chips)
+
+
+def weight_traffic(params: int, devices: int, micro_batches: int, *, compute_bytes: int = 2) -> float:
+    """HBM bytes per device per step that the weights alone cost under FSDP: every micro-batch reads all of them in
+    the compute dtype three times (forward, the rematerialized forward, backward), and the AdamW update reads this
+    device's shard of fp32 params, grads and both moments and writes params and moments (28 bytes per parameter)."""
+    return micro_batches * 3 * params * compute_bytes + 28 * params / devices
 
 
 def run_hours(flops_per_step: float, steps: int, chip: Chip, chips: int, mfu: float) -> float:
