@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from motionvla_jax import atomic, cli
-from motionvla_jax.data import errors, fixtures, pipeline, sources, stats
+from motionvla_jax.data import errors, fixtures, index, pipeline, sources, stats
 from motionvla_jax.data.steps import IntegerFeatureWarning, StepTable
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -76,7 +76,7 @@ def test_a_flipped_bit_is_an_error_naming_file_record_and_dataset_or_a_counted_s
                    names=(str(shard), "record 0", f"dataset '{NAME}'", "crc32c"))
     counter = pipeline.skips.SkipCounter((NAME,))
     source = sources.StandardSource(NAME, tmp_path, "train")
-    built = pipeline.index.build_index(NAME, len(source), source.__getitem__, skips=counter)
+    built = index.build_index(NAME, len(source), source.__getitem__, skips=counter)
     assert counter.get(NAME, "corrupt_record") == 1 and built.num_episodes == 2
 
 

@@ -10,6 +10,7 @@ import pytest
 from motionvla_jax import motion
 from motionvla_jax.data import registry, skips
 from motionvla_jax.data.pipeline_config import MotionLabeler, PipelineConfig
+from motionvla_jax.data.resolved import resolve_datasets
 from motionvla_jax.config_io import from_dict
 
 
@@ -40,7 +41,7 @@ def test_per_dataset_labelers_validate_and_round_trip_through_json():
 
 
 def test_pipeline_labels_each_dataset_with_its_own_labeler(tmp_path):
-    from motionvla_jax.data import fixtures, pipeline, records
+    from motionvla_jax.data import fixtures, records
     from motionvla_jax.data.sources import open_dataset
 
     fixtures.write_fixture("viola", tmp_path, num_episodes=2, seed=3)
@@ -48,7 +49,7 @@ def test_pipeline_labels_each_dataset_with_its_own_labeler(tmp_path):
                             motion_labelers={"viola": {"method": "fixed", "signal": "actions",
                                                        "fixed_relative_threshold": 0.5}})
     source = open_dataset("viola", str(tmp_path), "train")
-    plan = pipeline.plan_dataset(config, "viola", source, skips.SkipCounter(["viola"]))
+    plan = resolve_datasets(config, skips.SkipCounter(["viola"]), {"viola": source})[0].plan
     assert plan.motion_signal == "actions"
     episode = source[0]
     q01, q99 = motion.action_stats(np.concatenate([source[i].actions for i in range(len(source))]))
@@ -56,7 +57,7 @@ def test_pipeline_labels_each_dataset_with_its_own_labeler(tmp_path):
     theta = 0.5 * float(np.max(q99[:3] - q01[:3]) / 2)
     want = motion.label(episode.actions, 20.0, method="fixed", config=motion.FixedConfig(threshold=theta))
     np.testing.assert_array_equal(records.episode_motion_codes(episode, plan, config), want)
-    states = pipeline.plan_dataset(dataclasses.replace(config, motion_labelers=()), "viola", source,
-                                   skips.SkipCounter(["viola"]))
+    states = resolve_datasets(dataclasses.replace(config, motion_labelers=()), skips.SkipCounter(["viola"]),
+                              {"viola": source})[0].plan
     assert states.motion_signal == "states"  # the registry's default: the realized path
     assert not np.array_equal(states.motion_q99, plan.motion_q99)

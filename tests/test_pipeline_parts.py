@@ -11,6 +11,7 @@ from jax.sharding import PartitionSpec
 from motionvla_jax.batch import Batch
 from motionvla_jax.data import errors, index, mixture, order, sharding, skips
 from motionvla_jax.data.episode import StandardEpisode
+from motionvla_jax.data.resolved import resolve_datasets
 from motionvla_jax.data.sources import StandardSource
 from motionvla_jax.motion import MotionInputError
 from motionvla_jax.parallel.mesh import make_mesh
@@ -211,21 +212,21 @@ class CountingSource(StandardSource):
 
 
 def test_index_is_cached_on_disk_and_reused(tmp_path):
-    from motionvla_jax.data import fixtures, index_cache, pipeline
+    from motionvla_jax.data import fixtures, index_cache, pipeline, records
 
     fixtures.write_fixture("viola", tmp_path, num_episodes=3, seed=2)
     config = pipeline.PipelineConfig(datasets=("viola",), data_dir=str(tmp_path), seq_len=96, log_every_s=3600.0)
     source = CountingSource("viola", tmp_path, "train")
-    first = pipeline.plan_dataset(config, "viola", source, skips.SkipCounter(["viola"]))
+    first = resolve_datasets(config, skips.SkipCounter(["viola"]), {"viola": source})[0].plan
     assert CountingSource.reads == 3
-    path = index_cache.cache_file(source, "train", pipeline.motion_signal_code("states"))
+    path = index_cache.cache_file(source, "train", records.motion_signal_code("states"))
     assert path is not None and path.is_file() and path.parent == source.raw.path
-    again = pipeline.plan_dataset(config, "viola", source, skips.SkipCounter(["viola"]))
+    again = resolve_datasets(config, skips.SkipCounter(["viola"]), {"viola": source})[0].plan
     assert CountingSource.reads == 3  # nothing read the second time
     np.testing.assert_array_equal(again.index.rows, first.index.rows)
     np.testing.assert_array_equal(again.motion_q01, first.motion_q01)
     np.testing.assert_array_equal(again.motion_q99, first.motion_q99)
     path.write_bytes(b"damaged")  # a broken cache is rebuilt, not trusted
-    rebuilt = pipeline.plan_dataset(config, "viola", source, skips.SkipCounter(["viola"]))
+    rebuilt = resolve_datasets(config, skips.SkipCounter(["viola"]), {"viola": source})[0].plan
     assert CountingSource.reads == 6
     np.testing.assert_array_equal(rebuilt.index.rows, first.index.rows)

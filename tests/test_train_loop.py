@@ -6,6 +6,7 @@ The runs use the 8 host CPU devices of the test session (FSDP over 8); a persist
 repeated compiles of the same step cheap.
 """
 
+import collections
 import dataclasses
 import json
 import os
@@ -48,11 +49,47 @@ def losses(workdir):
     return [row["loss"] for row in latest_rows(read_metrics(workdir))]
 
 
+LOOKUPS = collections.Counter()  # what full_run's train() looked up, per dataset (spec, source, statistics)
+
+
+def _count_lookups(mp: pytest.MonkeyPatch) -> None:
+    from motionvla_jax.data import registry, sources, stats
+
+    get, init, statistics = registry.get, sources.StandardSource.__init__, stats.dataset_statistics
+
+    def counting_get(name, data_dir=None):
+        LOOKUPS["spec", name] += 1
+        return get(name, data_dir)
+
+    def counting_init(self, dataset, data_dir, split="train", **kwargs):
+        init(self, dataset, data_dir, split, **kwargs)
+        LOOKUPS["source", self.spec.name, split] += 1
+
+    def counting_statistics(dataset, data_dir, **kwargs):
+        LOOKUPS["statistics", getattr(dataset, "name", dataset)] += 1
+        return statistics(dataset, data_dir, **kwargs)
+
+    mp.setattr(registry, "get", counting_get)
+    mp.setattr(sources.StandardSource, "__init__", counting_init)
+    mp.setattr(stats, "dataset_statistics", counting_statistics)
+
+
 @pytest.fixture(scope="module")
 def full_run(data_dir, compile_cache, tmp_path_factory):
     workdir = tmp_path_factory.mktemp("full")
-    result = train(config(data_dir), str(workdir))
+    with pytest.MonkeyPatch.context() as mp:
+        _count_lookups(mp)
+        result = train(config(data_dir), str(workdir))
     return workdir, result
+
+
+def test_train_resolves_each_dataset_spec_source_and_statistics_once(full_run):
+    """Followed through train(config) to its last checkpoint: the registry is asked once per dataset, its training
+    split opened once and its statistics computed once (they read the "all" split, opened once by them); the
+    pipeline's ResolvedDataset is handed down to everything else."""
+    names = presets.get("tiny-finetune-libero_spatial").data.datasets
+    assert LOOKUPS == collections.Counter({key: 1 for name in names for key in (
+        ("spec", name), ("source", name, "train"), ("source", name, "all"), ("statistics", name))}), dict(LOOKUPS)
 
 
 def test_tiny_preset_learns_and_logs_every_metric(full_run):
@@ -156,3 +193,4 @@ def test_plot_metrics_writes_a_png(full_run, tmp_path, capsys):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
     assert cli.main(["plot", "metrics", str(tmp_path / "nothing"), "--out", str(png)]) == 2
     assert "no metrics" in capsys.readouterr().err
+

@@ -12,8 +12,9 @@ Workers compute records, not batches, and grain interleaves them back in order, 
 any ``num_workers``; an iterator state saved with one worker count restores into another (``set_state``
 converts it), and a script that would start workers from unguarded top-level code is refused.
 
-``build_pipeline`` first indexes every dataset once (index.py: bad episodes skipped and counted, images never
-decoded) and takes the q01/q99 of the labeler's input signal on the way. ``SampleLoader`` (records.py) does the
+``build_pipeline`` first resolves every dataset once (resolved.py: its spec, source, statistics and labeler, handed
+down from there), indexes it (index.py: bad episodes skipped and counted, images never decoded) and takes the
+q01/q99 of the labeler's input signal on the way. ``SampleLoader`` (records.py) does the
 per-record work. Bad records found at load time (undecodable image, prompt longer than ``seq_len``) come out as
 ``Skipped`` markers; ``FoldSkips`` drops them *before* batching, so every batch is full and fixed-shape, and
 forwards their counts with the next good record; ``ToBatch`` adds them to the iterator's ``SkipCounter`` in the
@@ -31,13 +32,12 @@ from typing import Any
 import grain
 import numpy as np
 
-from motionvla_jax import motion
 from motionvla_jax.batch import Batch
-from motionvla_jax.data import errors, index, index_cache, mixture, order, sharding, skips
-from motionvla_jax.data.episode import StandardEpisode
+from motionvla_jax.data import errors, mixture, order, sharding, skips
+from motionvla_jax.data.main_guard import MainGuardError, check_main_guard  # noqa: F401  (MainGuardError: re-exported)
 from motionvla_jax.data.pipeline_config import PipelineConfig
-from motionvla_jax.data.records import (BackendTokenizer, DatasetPlan, SampleLoader, Skipped, motion_signal,
-                                        motion_signal_code)
+from motionvla_jax.data.records import BackendTokenizer, DatasetPlan, SampleLoader, Skipped
+from motionvla_jax.data.resolved import ResolvedDataset, resolve_datasets
 from motionvla_jax.tokens import load_qwen_tokenizer
 
 __all__ = ["PipelineConfig", "Pipeline", "PipelineIterator", "build_pipeline", "record_seed"]
@@ -263,59 +263,6 @@ def state_at(position: int, num_workers: int) -> dict[str, Any]:
             "exhausted": [0] * num_workers, "future_states": {}}
 
 
-class MainGuardError(RuntimeError):
-    """Worker processes started from a script's top level without ``if __name__ == "__main__":``."""
-
-
-def check_main_guard() -> None:
-    """Refuses to start worker processes from unguarded top-level code of the main script.
-
-    grain starts workers with ``spawn``, which re-runs the main script in every worker; unguarded code there builds
-    the pipeline again, its workers cannot start (Python forbids it during bootstrap) and the parent waits forever.
-    Checked when the first batch is requested (that starts the workers): in the parent, the top-level line that is
-    running against the script's ``__main__`` blocks, and, as a backstop, in a worker that is bootstrapping.
-    """
-    import multiprocessing
-    import sys
-
-    hint = ("put the code that builds and iterates the pipeline under `if __name__ == \"__main__\":` "
-            "(worker processes re-run the main script), or use num_workers=0")
-    if getattr(multiprocessing.current_process(), "_inheriting", False):
-        raise MainGuardError(f"a worker process is re-running the main script's top level: {hint}")
-    main = sys.modules.get("__main__")
-    main_file = getattr(main, "__file__", None)
-    if not main_file or not main_file.endswith(".py"):
-        return
-    frame = sys._getframe(1)
-    while frame is not None:
-        if frame.f_code.co_name == "<module>" and frame.f_globals.get("__name__") == "__main__":
-            if not _inside_main_block(main_file, frame.f_lineno):
-                raise MainGuardError(f"{main_file}, line {frame.f_lineno}: the pipeline starts worker processes "
-                                     f"from the script's top level: {hint}")
-            return
-        frame = frame.f_back
-
-
-def _inside_main_block(path: str, line: int) -> bool:
-    """Whether ``line`` of the script at ``path`` lies in a module-level ``if __name__ == "__main__":`` block."""
-    import ast
-
-    try:
-        with open(path, encoding="utf-8") as f:
-            tree = ast.parse(f.read())
-    except (OSError, SyntaxError, UnicodeDecodeError):
-        return True  # cannot tell: do not block
-    for node in tree.body:
-        if isinstance(node, ast.If) and isinstance(node.test, ast.Compare) and len(node.test.comparators) == 1:
-            sides = [node.test.left, node.test.comparators[0]]
-            names = {n.id for n in sides if isinstance(n, ast.Name)}
-            values = {n.value for n in sides if isinstance(n, ast.Constant)}
-            if names == {"__name__"} and values == {"__main__"} and isinstance(node.test.ops[0], ast.Eq):
-                if node.body[0].lineno <= line <= (node.end_lineno or line):
-                    return True
-    return False
-
-
 @dataclasses.dataclass(frozen=True)
 class Pipeline:
     """A built pipeline: ``iter(pipeline)`` gives a fresh ``PipelineIterator`` at the start of the data."""
@@ -327,6 +274,7 @@ class Pipeline:
     dataset: grain.IterDataset
     loader: SampleLoader
     rows: grain.MapDataset  # this process's (dataset, episode, step) rows in reading order, before any skip
+    resolved: tuple[ResolvedDataset, ...] = ()  # per dataset: spec, source, statistics, labeler (resolved.py)
 
     @property
     def datasets(self) -> tuple[str, ...]:
@@ -344,80 +292,6 @@ class Pipeline:
         return iter(self.dataset)
 
 
-def _statistics_entry(config: PipelineConfig, name: str, strict: bool) -> Mapping[str, Any]:
-    from motionvla_jax.data import stats
-
-    if config.statistics_path is not None:
-        table = stats.load_dataset_statistics(config.statistics_path)
-        if name not in table:
-            raise KeyError(f"{config.statistics_path}: no statistics for dataset {name!r} (has {sorted(table)})")
-        entry = table[name]
-        if config.state and not isinstance(entry.get("state"), Mapping):
-            raise errors.UnknownInputError(f"{config.statistics_path}: dataset {name!r} has no 'state' statistics "
-                                           "(the raw proprio vector's q01/q99; recompute with `motionvla data stats`)")
-        return entry
-    return stats.dataset_statistics(name, config.data_dir, skip_bad_episodes=not strict)
-
-
-def plan_dataset(config: PipelineConfig, name: str, source: Sequence, counter: skips.SkipCounter) -> DatasetPlan:
-    """Indexes one dataset (bad episodes skipped and counted; cached on disk for registry sources) and gathers its
-    statistics."""
-    from motionvla_jax.data import registry
-
-    spec = registry.get(name, config.data_dir)
-    if config.wrist_camera:
-        spec.require_key("wrist_image_key")
-    if config.state:
-        spec.require_key("proprio_key")
-    labeler = config.labeler_for(name)
-    signal = spec.motion_signal if labeler.signal == "auto" else labeler.signal
-    cache = index_cache.cache_file(source, config.split, motion_signal_code(signal))  # holds the signal's q01/q99
-    cached = index_cache.load(cache)
-    if cached is not None and not (config.strict and cached[1]):  # strict: re-read to raise the real error
-        lengths, skipped, q01, q99 = cached
-        logger.info("index of %s: %d episodes from %s", name, len(lengths), cache)
-        for reason, count in skipped.items():
-            counter.add(name, reason, count)
-        built = index.StepIndex(dataset=name, rows=index.rows_from_lengths(lengths), episode_lengths=lengths)
-    else:
-        signals = []
-
-        def load(episode: int) -> StandardEpisode:
-            loaded = source[episode]
-            signals.append(motion_signal(loaded, signal))  # the labeler's input, for its q01/q99
-            return loaded
-
-        before = {r: counter.get(name, r) for r in skips.REASONS}
-        built = index.build_index(name, len(source), load, skips=counter, strict=config.strict)
-        q01, q99 = motion.action_stats(np.concatenate(signals)) if signals else (None, None)
-        if signals:
-            skipped = {r: counter.get(name, r) - before[r] for r in skips.REASONS if counter.get(name, r) > before[r]}
-            index_cache.save(cache, built.episode_lengths, skipped, q01, q99)
-    if len(built) == 0:
-        raise ValueError(f"dataset {name!r} under {config.data_dir}: no usable steps in split {config.split!r} "
-                         f"({counter.total(name)} episodes skipped: {counter.summary()})")
-    entry = _statistics_entry(config, name, config.strict)
-    state_statistics = None
-    if config.state:
-        if not isinstance(entry.get("state"), Mapping):
-            raise errors.UnknownInputError(f"dataset {name!r}: no statistics of its proprio vector "
-                                           f"({spec.proprio_key!r}) were computed; is the key in every episode?")
-        state_statistics = entry["state"]
-        from motionvla_jax.data.stats import narrow_state_dimensions
-
-        for line in narrow_state_dimensions(state_statistics):
-            logger.warning("dataset %s: %s", name, line)
-    return DatasetPlan(name=name, fps=float(spec.fps), index=built, action_statistics=entry["action"],
-                       motion_q01=np.asarray(q01, np.float32), motion_q99=np.asarray(q99, np.float32),
-                       motion_signal=signal, labeler=labeler, state_statistics=state_statistics)
-
-
-def _open_sources(config: PipelineConfig, names: Sequence[str]) -> list[Sequence]:
-    from motionvla_jax.data.sources import open_dataset
-
-    return [open_dataset(name, config.data_dir, config.split, wrist=config.wrist_camera) for name in names]
-
-
 def build_pipeline(
     config: PipelineConfig,
     *,
@@ -431,24 +305,11 @@ def build_pipeline(
     it must be picklable when ``num_workers > 0``. Unknown dataset names are skipped and counted (``strict``:
     raised). ``process_index/count`` default to jax's; each process reads a disjoint shard.
     """
-    from motionvla_jax.data import registry
-
     counter = skips.SkipCounter(config.datasets, log_every_s=config.log_every_s)
-    names = []
-    for name in config.datasets:
-        try:
-            registry.get(name, config.data_dir)
-        except errors.UnknownDatasetError:
-            if config.strict:
-                raise
-            counter.add(name, "unknown_dataset")
-            logger.warning("data pipeline: unknown dataset %r left out of the mixture", name)
-            continue
-        names.append(name)
-    if not names:
-        raise errors.UnknownDatasetError(f"none of the datasets {config.datasets} is registered")
-    opened = [sources[name] for name in names] if sources is not None else _open_sources(config, names)
-    plans = tuple(plan_dataset(config, name, source, counter) for name, source in zip(names, opened))
+    resolved = resolve_datasets(config, counter, sources)  # each dataset looked up once, here, and handed down
+    names = [r.name for r in resolved]
+    opened = [r.source for r in resolved]
+    plans = tuple(r.plan for r in resolved)
     if config.state:  # one state token width for the whole mixture
         widths = {p.name: len(p.state_statistics["q01"]) for p in plans}
         if len(set(widths.values())) > 1:
@@ -499,7 +360,7 @@ def build_pipeline(
     it = ToBatchIterDataset(it, [p.name for p in plans], counter.to_state(), config.log_every_s,
                             config.num_workers, order_settings(config, process_index, process_count))
     return Pipeline(config=config, plans=plans, probabilities=probabilities, skips=counter, dataset=it,
-                    loader=loader, rows=rows)
+                    loader=loader, rows=rows, resolved=resolved)
 
 
 def _derived_seed(seed: int, stream: int) -> int:

@@ -19,7 +19,7 @@ import numpy as np
 from motionvla_jax import atomic
 from motionvla_jax.data import cache, registry
 from motionvla_jax.data.errors import DataError
-from motionvla_jax.data.spec import ACTION_DIMENSIONS
+from motionvla_jax.data.spec import ACTION_DIMENSIONS, DatasetSpec
 from motionvla_jax.motion.magnitude import MAX_ABS_VALUE
 
 # EEF_POS: six normalized dims, the gripper (absolute 0/1) is not normalized.
@@ -94,10 +94,12 @@ def cache_path(dataset_path: Path, key: str, cache_dir: str | os.PathLike | None
     return cache.location(dataset_path, f"dataset_statistics_{key}.json", cache_dir)
 
 
-def dataset_statistics(name: str, data_dir: str | os.PathLike, *, split: str = "all", version: str | None = None,
+def dataset_statistics(dataset: str | DatasetSpec, data_dir: str | os.PathLike, *, split: str = "all",
+                       version: str | None = None,
                        cache_dir: str | os.PathLike | None = None, use_cache: bool = True,
                        skip_bad_episodes: bool = False, progress_every_s: float = 2.0, stream=None) -> dict:
-    """Statistics of registered dataset ``name`` (one OpenVLA-shaped entry), computed once and cached.
+    """Statistics of a dataset (its spec, or a name looked up here), one OpenVLA-shaped entry, computed once and
+    cached.
 
     ``skip_bad_episodes=True`` leaves out episodes that raise a ``DataError`` and reports their count as
     ``num_skipped_episodes``; by default the first bad episode raises.
@@ -106,7 +108,8 @@ def dataset_statistics(name: str, data_dir: str | os.PathLike, *, split: str = "
     from motionvla_jax.data.sources import open_dataset
 
     stream = stream if stream is not None else sys.stderr
-    source = open_dataset(name, data_dir, split, version=version)
+    source = open_dataset(dataset, data_dir, split, version=version)
+    name = source.spec.name
     path = source.raw.path if hasattr(source, "raw") else source.path  # RLDS: .../NAME/VERSION; LeRobot: its root
     target = cache_path(path, statistics_key(path, source.spec, split), cache_dir)
     if use_cache and target.is_file():

@@ -61,19 +61,20 @@ def image_facts(value) -> dict[str, Any]:
     return {"render_size": [int(array.shape[0]), int(array.shape[1])], "encoding": "raw", "jpeg_quality": None}
 
 
-def dataset_facts(name: str, data_dir: str) -> dict[str, Any]:
-    """The recorded facts of one dataset (see the module docstring)."""
-    from motionvla_jax.data import registry, sources
+def dataset_facts(dataset, data_dir: str) -> dict[str, Any]:
+    """The recorded facts of one dataset, its ``DatasetSpec`` or a name looked up here (see the module docstring)."""
+    from motionvla_jax.data import sources
     from motionvla_jax.data.steps import StepTable
 
-    spec = registry.get(name, data_dir)
+    spec = sources.resolve(dataset, data_dir)
+    name = spec.name
     facts: dict[str, Any] = {"camera": spec.image_key, "wrist_camera": spec.wrist_image_key,
                              "state_key": spec.proprio_key, "control_hz": float(spec.fps), "notes": spec.notes}
     if spec.source_format != "rlds":
         facts["unreadable"] = f"{spec.source_format} storage: frames are decoded video, not read here"
         return facts
     try:
-        path = sources.dataset_dir(name, data_dir)
+        path = sources.dataset_dir(spec, data_dir)
         raw = sources.EpisodeSource(path, "train")[0]
         steps = StepTable(raw, dataset=name, episode=0)
         facts.update(image_facts(steps.raw(0, spec.image_key)))
@@ -111,6 +112,8 @@ def _generator_record(path: Path) -> dict[str, Any]:
     return out
 
 
-def record(config) -> dict[str, dict[str, Any]]:
-    """``{dataset: facts}`` for every dataset of a ``TrainConfig``'s mixture."""
-    return {name: dataset_facts(name, config.data.data_dir) for name in config.data.datasets}
+def record(config, specs: dict | None = None) -> dict[str, dict[str, Any]]:
+    """``{dataset: facts}`` for every dataset of a ``TrainConfig``'s mixture; ``specs`` (name -> ``DatasetSpec``,
+    the pipeline's resolved datasets) are used as they are, not looked up again."""
+    specs = specs or {}
+    return {name: dataset_facts(specs.get(name, name), config.data.data_dir) for name in config.data.datasets}

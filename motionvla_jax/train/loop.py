@@ -419,7 +419,8 @@ def _train(config: TrainConfig, workdir_path: Path, mesh) -> TrainResult:
     mgr = ckpt.manager(workdir_path, keep=config.checkpoint.keep, async_save=config.checkpoint.async_save)
     from motionvla_jax.train import data_facts
 
-    observation = None if config.vlm.enabled else data_facts.record(config)  # conversations have no camera
+    observation = None if config.vlm.enabled else data_facts.record(  # conversations have no camera to record
+        config, {r.name: r.spec for r in pipeline.resolved})
     assets = ckpt.assets_dict(config, statistics, tokenizer_facts(config), observation)
     start = 0
     if mgr.latest_step() is not None:
