@@ -50,10 +50,12 @@ def compile_seconds(cfg, *, batch: int, seq: int, max_targets: int | None) -> di
     import jax
     from flax import nnx
 
-    from motionvla_jax.models.vla import VLA, loss_fn, trainable_filter
+    from motionvla_jax.models.vla import VLA, loss_fn
+    from motionvla_jax.train.config import OptimConfig
+    from motionvla_jax.train.state import trainable_predicate
 
     abstract = nnx.eval_shape(lambda: VLA(cfg, nnx.Rngs(0)))
-    graphdef, params, rest = nnx.split(abstract, trainable_filter(cfg), ...)
+    graphdef, params, rest = nnx.split(abstract, trainable_predicate(cfg, OptimConfig()), ...)
 
     def loss(params, rest, batch):
         return loss_fn(nnx.merge(graphdef, params, rest), batch, max_targets=max_targets)

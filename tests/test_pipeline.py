@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+import orbax.checkpoint as ocp
 
 from motionvla_jax import motion
 from motionvla_jax.data import augment, checkpoint, fixtures, pipeline, registry, sharding
@@ -143,14 +144,18 @@ def test_resume_from_state_and_from_orbax_gives_the_same_batches(data_dir, tmp_p
     it = iter(pipeline.build_pipeline(config))
     _take(it, 3)
     state = it.get_state()
-    checkpoint.save_iterator(tmp_path / "ckpt", 3, it)
+    with ocp.CheckpointManager(tmp_path / "ckpt") as manager:  # the data item as train.checkpoint writes it
+        manager.save(3, args=ocp.args.Composite(**{checkpoint.DATA_ITEM: checkpoint.save_args(it)}))
+        manager.wait_until_finished()
     expected = _take(it, 3)
 
     fresh = iter(pipeline.build_pipeline(config))
     fresh.set_state(state)
     _assert_batches_equal(_take(fresh, 3), expected)
 
-    restored = checkpoint.restore_iterator(tmp_path / "ckpt", iter(pipeline.build_pipeline(config)))
+    with ocp.CheckpointManager(tmp_path / "ckpt") as manager:
+        restored = manager.restore(3, args=ocp.args.Composite(**{checkpoint.DATA_ITEM: checkpoint.restore_args(
+            iter(pipeline.build_pipeline(config)))}))[checkpoint.DATA_ITEM]
     _assert_batches_equal(_take(restored, 3), expected)
 
 

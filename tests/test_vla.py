@@ -19,9 +19,10 @@ from motionvla_jax.models.vla import (
     insert_after_first,
     loss_fn,
     token_metrics,
-    trainable_filter,
 )
 from motionvla_jax.parallel.rules import variable_logical_axes
+from motionvla_jax.train.config import OptimConfig
+from motionvla_jax.train.state import trainable_predicate
 from test_vision import filled_randomly
 
 CFG = VLAConfig.preset("tiny")
@@ -183,13 +184,13 @@ def test_freeze_vision_filters_and_gradients_under_bf16_compute(model):
     frozen_cfg = CFG.replace(freeze="vision").with_precision(dtype="bfloat16", param_dtype="float32")
     assert frozen_cfg.llm.dtype == frozen_cfg.dino.dtype == frozen_cfg.siglip.dtype == "bfloat16"
     vla = filled_randomly(lambda: VLA(frozen_cfg, nnx.Rngs(0)))  # the same weights as `model`
-    trainable = nnx.state(vla, trainable_filter(frozen_cfg))
+    trainable = nnx.state(vla, trainable_predicate(frozen_cfg, OptimConfig()))
     frozen = nnx.state(vla, frozen_filter(frozen_cfg))
     paths = lambda s: {p[0] for p, _ in nnx.to_flat_state(s)}  # noqa: E731
     assert paths(trainable) == {"projector", "llm"} and paths(frozen) == {"vision"}
     everything = len(nnx.to_flat_state(nnx.state(vla, nnx.Param)))
     assert len(nnx.to_flat_state(trainable)) + len(nnx.to_flat_state(frozen)) == everything
-    assert len(nnx.to_flat_state(nnx.state(vla, trainable_filter(CFG)))) == everything
+    assert len(nnx.to_flat_state(nnx.state(vla, trainable_predicate(CFG, OptimConfig())))) == everything
     assert len(nnx.to_flat_state(nnx.state(vla, frozen_filter(CFG)))) == 0
     # fp32 master weights, bf16 compute; the frozen towers pass no gradient into the projector's input
     assert {x.dtype for x in jax.tree.leaves(nnx.state(vla, nnx.Param))} == {jnp.dtype("float32")}

@@ -43,8 +43,13 @@ def normalize_actions(actions: np.ndarray, stats: Mapping) -> np.ndarray:
     return np.where(mask & constant, 0.0, out).astype(np.float32)
 
 
+def unnormalize(normalized, lo, hi, mask, *, xp=np):
+    """The inverse on arrays: ``0.5 (n + 1) (q99 - q01) + q01`` where ``mask``, else ``n`` as it is. ``xp`` is numpy
+    or ``jax.numpy`` (the train step de-normalizes its predictions in the jitted program with the same formula)."""
+    return xp.where(mask, 0.5 * (normalized + 1) * (hi - lo) + lo, normalized)
+
+
 def unnormalize_actions(normalized: np.ndarray, stats: Mapping) -> np.ndarray:
     """Inverse on masked dims: ``0.5 (n + 1) (q99 - q01) + q01``; unmasked dims pass through."""
     lo, hi, _, mask = _arrays(stats)
-    normalized = np.asarray(normalized, dtype=np.float32)
-    return np.where(mask, 0.5 * (normalized + 1) * (hi - lo) + lo, normalized).astype(np.float32)
+    return unnormalize(np.asarray(normalized, dtype=np.float32), lo, hi, mask).astype(np.float32)

@@ -30,6 +30,7 @@ from motionvla_jax.models.projector import Projector
 from motionvla_jax.models.qwen2 import Qwen2, QwenConfig, positions_from_valid
 from motionvla_jax.models.vision import ViTConfig
 from motionvla_jax.parallel.rules import constrain
+from motionvla_jax.tokens.qwen import QWEN
 
 Freeze = Literal["none", "vision"]
 FREEZE_OPTIONS = ("none", "vision")
@@ -142,13 +143,6 @@ def insert_after_first(text: jax.Array, patches: jax.Array) -> jax.Array:
 def text_valid(tokens: jax.Array, lengths: jax.Array) -> jax.Array:
     """bool ``[B, L]``: ``t < lengths[b]``."""
     return jnp.arange(tokens.shape[1], dtype=jnp.int32)[None, :] < lengths[:, None]
-
-
-def trainable_filter(config: VLAConfig):
-    """nnx filter of the parameters that train under ``config.freeze``."""
-    if config.freeze == "vision":
-        return nnx.All(nnx.Param, nnx.Not(nnx.PathContains("vision")))
-    return nnx.Param
 
 
 def frozen_filter(config: VLAConfig):
@@ -274,29 +268,44 @@ class VLA(nnx.Module):
         return self.llm.logits(hidden)
 
 
-def token_metrics(
-    logits: jax.Array, targets: jax.Array, mask: jax.Array, *, action_begin: int, num_action_tokens: int
-) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """Masked mean cross-entropy and greedy accuracies, split into action and motion (other) targets.
+def action_targets(targets: jax.Array, mask: jax.Array, *, action_begin: int, num_action_tokens: int) -> jax.Array:
+    """bool ``[B, T]``: the masked-in targets that are action ids ``[action_begin, action_begin + num_action_tokens)``."""
+    return mask.astype(bool) & (targets >= action_begin) & (targets < action_begin + num_action_tokens)
 
-    ``logits [B, T, V]``, ``targets int [B, T]``, ``mask bool [B, T]``. An accuracy over no targets is 0;
-    the target counts come back too so a caller can weight across batches.
+
+def token_metrics(
+    logits: jax.Array, targets: jax.Array, mask: jax.Array, *, action_begin: int, num_action_tokens: int,
+    end_id: int = QWEN.im_end,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """Masked mean cross-entropy and greedy accuracies, split into action and motion targets: the one definition
+    of each metric (docs/CONTRACTS.md), which the train and eval steps sum over micro-batches.
+
+    ``logits [B, T, V]``, ``targets int [B, T]``, ``mask bool [B, T]``. Action targets are the action ids; motion
+    targets the other masked-in ids except ``end_id``: a turn's ``<|im_end|>`` counts in the loss but in neither
+    accuracy (a "w/o motion" run would otherwise report the end of its action turn as perfect motion). An accuracy
+    over no targets is 0; the sums and counts come back too, so a caller can weight across batches.
     """
     mask = mask.astype(bool)
     logp = jax.nn.log_softmax(logits.astype(jnp.float32), axis=-1)
     nll = -jnp.take_along_axis(logp, targets[..., None].astype(jnp.int32), axis=-1)[..., 0]
     count = jnp.sum(mask)
-    loss = jnp.sum(jnp.where(mask, nll, 0.0)) / jnp.maximum(count, 1)
+    nll_sum = jnp.sum(jnp.where(mask, nll, 0.0))
+    loss = nll_sum / jnp.maximum(count, 1)
     correct = jnp.argmax(logits, axis=-1) == targets
-    is_action = (targets >= action_begin) & (targets < action_begin + num_action_tokens)
-    action, motion = mask & is_action, mask & ~is_action
+    action = action_targets(targets, mask, action_begin=action_begin, num_action_tokens=num_action_tokens)
+    motion = mask & ~action & (targets != end_id)
     n_action, n_motion = jnp.sum(action), jnp.sum(motion)
+    motion_correct, action_correct = jnp.sum(correct & motion), jnp.sum(correct & action)
     metrics = {
         "loss": loss,
-        "motion_accuracy": jnp.sum(correct & motion) / jnp.maximum(n_motion, 1),
-        "action_accuracy": jnp.sum(correct & action) / jnp.maximum(n_action, 1),
+        "motion_accuracy": motion_correct / jnp.maximum(n_motion, 1),
+        "action_accuracy": action_correct / jnp.maximum(n_action, 1),
         "num_motion_targets": n_motion,
         "num_action_targets": n_action,
+        "num_targets": count,
+        "nll_sum": nll_sum,
+        "motion_correct": motion_correct,
+        "action_correct": action_correct,
     }
     return loss, metrics
 
@@ -329,14 +338,15 @@ def optional_inputs(batch) -> dict[str, jax.Array | None]:
             "state": None if state is None else jnp.asarray(state)}
 
 
-def loss_fn(model: VLA, batch, *, max_targets: int | None = None) -> tuple[jax.Array, dict[str, jax.Array]]:
-    """``(loss, metrics)`` of a ``Batch``: next-token cross-entropy on the masked-in targets only.
+def batch_logits(model: VLA, batch, *, max_targets: int | None = None
+                 ) -> tuple[jax.Array, jax.Array, jax.Array, jax.Array]:
+    """``(logits, targets, mask, dropped)`` at the next-token targets of a ``Batch``: the masked-in ones only.
 
     ``max_targets``: compute LLM logits only at the first ``max_targets`` targets of each row (static
     ``[B, max_targets, V]`` instead of ``[B, L - 1, V]``; with a 151,936-id vocabulary the full logits
     dominate memory and time). The result equals the full computation whenever no row has more targets;
-    ``metrics["dropped_targets"]`` counts the targets that did not fit (always 0 without ``max_targets``),
-    so a trainer can refuse a batch that loses targets.
+    ``dropped`` counts the targets that did not fit (always 0 without ``max_targets``), so a trainer can refuse a
+    batch that loses targets.
     """
     if max_targets is not None and (isinstance(max_targets, bool) or not isinstance(max_targets, int)
                                     or max_targets < 1):
@@ -354,10 +364,16 @@ def loss_fn(model: VLA, batch, *, max_targets: int | None = None) -> tuple[jax.A
         index, mask, dropped = first_targets(mask, max_targets)
         logits = model.target_logits(images, tokens, lengths, index, **extra)
         targets = jnp.take_along_axis(targets, index, axis=1)
+    return logits, targets, mask, dropped
+
+
+def loss_fn(model: VLA, batch, *, max_targets: int | None = None) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """``(loss, metrics)`` of a ``Batch``: ``batch_logits`` then ``token_metrics`` (the train step's own two
+    halves), plus ``dropped_targets``."""
+    logits, targets, mask, dropped = batch_logits(model, batch, max_targets=max_targets)
     cfg = model.config
-    loss, metrics = token_metrics(
-        logits, targets, mask, action_begin=cfg.action_begin, num_action_tokens=cfg.num_action_tokens
-    )
+    loss, metrics = token_metrics(logits, targets, mask, action_begin=cfg.action_begin,
+                                  num_action_tokens=cfg.num_action_tokens)
     return loss, {**metrics, "dropped_targets": dropped}
 
 

@@ -34,6 +34,27 @@ from motionvla_jax.train.workdir import CONFIG_FILE
 logger = logging.getLogger(__name__)
 
 
+class IntervalMeans:
+    """The logged metrics: each one's mean over the steps of the logging interval (openpi's habit), summed on the
+    device so logging stays one transfer; ``lr`` is the last step's (the schedule at the logged step)."""
+
+    LAST = ("lr",)
+
+    def __init__(self):
+        self.sums, self.count = None, 0
+
+    def add(self, metrics: dict) -> None:
+        self.sums = dict(metrics) if self.sums is None else {k: self.sums[k] + v if k not in self.LAST else v
+                                                             for k, v in metrics.items()}
+        self.count += 1
+
+    def means(self) -> dict[str, float]:
+        values = {k: float(v) if k in self.LAST else float(v) / self.count
+                  for k, v in jax.device_get(self.sums).items()}
+        self.sums, self.count = None, 0
+        return values
+
+
 class TargetsDroppedError(TrainConfigError):
     """A batch had more loss targets per row than ``max_targets``: training on it would be silently wrong."""
 
@@ -443,6 +464,7 @@ def _train(config: TrainConfig, workdir_path: Path, mesh) -> TrainResult:
     timer = StepTimer(config, trainer.mesh)  # measures a CPU's matmul peak: outside the job's mesh context
     with jax.set_mesh(mesh):  # activation constraints (parallel.rules.constrain) read the mesh from here
         dropped = jnp.zeros((), jnp.float32)
+        interval = IntervalMeans()
         step = start
         preempted = False
         with _Preemption() as preemption, writer.progress(start, config.steps) as bar:
@@ -455,11 +477,12 @@ def _train(config: TrainConfig, workdir_path: Path, mesh) -> TrainResult:
                     trainable, opt_state, metrics = trainer.step_fn(
                         trainable, rest, opt_state, jnp.asarray(step, jnp.int32), batch, trainer.table)
                     dropped = dropped + metrics["dropped_targets"]
+                    interval.add(metrics)
                     step += 1
                     timer.stepped()
                     last = step == config.steps
                     if step % config.log.every == 0 or last:
-                        values = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                        values = interval.means()  # each metric's mean over the steps since the last log
                         if float(dropped) > 0:
                             raise TargetsDroppedError(
                                 f"max_targets: by step {step}, {int(float(dropped))} loss targets fell beyond "

@@ -18,7 +18,8 @@ import numpy as np
 import optax
 
 from motionvla_jax.batch import Batch
-from motionvla_jax.models.vla import first_targets, optional_inputs, text_valid, token_metrics
+from motionvla_jax.data.normalize import unnormalize
+from motionvla_jax.models.vla import action_targets, batch_logits, text_valid, token_metrics
 from motionvla_jax.parallel.rules import constrain
 from motionvla_jax.tokens import QWEN, ActionTokenizer
 from motionvla_jax.train.state import Parts
@@ -39,33 +40,19 @@ def statistics_table(statistics: Sequence[Mapping[str, Any]]) -> dict[str, np.nd
 
 def _unnormalize(values: jax.Array, dataset_index: jax.Array, table: Mapping[str, jax.Array]) -> jax.Array:
     lo, hi, mask = (table[k][dataset_index] for k in ("q01", "q99", "mask"))
-    return jnp.where(mask, 0.5 * (values + 1) * (hi - lo) + lo, values)
+    return unnormalize(values, lo, hi, mask, xp=jnp)
 
 
 def batch_sums(model, batch: Batch, *, max_targets: int | None, table: Mapping[str, jax.Array],
                end_id: int = QWEN.im_end) -> dict:
-    """Sums over one (micro-)batch: NLL, correct predictions, target counts, de-normalized action L1."""
+    """Sums over one (micro-)batch: NLL, correct predictions and target counts (``vla.token_metrics``, the one
+    definition of each metric), and the de-normalized action L1."""
     cfg = model.config
-    tokens, lengths = batch.tokens, batch.lengths
-    mask = batch.loss_mask[:, 1:] & text_valid(tokens, lengths)[:, 1:]
-    targets = tokens[:, 1:]
-    dropped = jnp.zeros((), jnp.int32)
-    if max_targets is None:
-        logits = model.target_logits(batch.images, tokens, lengths, **optional_inputs(batch))
-    else:
-        index, mask, dropped = first_targets(mask, max_targets)
-        logits = model.target_logits(batch.images, tokens, lengths, index, **optional_inputs(batch))
-        targets = jnp.take_along_axis(targets, index, axis=1)
-    loss, _ = token_metrics(logits, targets, mask, action_begin=cfg.action_begin,
-                            num_action_tokens=cfg.num_action_tokens)
-    # Accuracies: action tokens, and motion text; the turns' end tokens count in the loss but in neither accuracy
-    # (a "w/o motion" run would otherwise report the <|im_end|> after its actions as perfect motion).
+    logits, targets, mask, dropped = batch_logits(model, batch, max_targets=max_targets)
+    _, m = token_metrics(logits, targets, mask, action_begin=cfg.action_begin,
+                         num_action_tokens=cfg.num_action_tokens, end_id=end_id)
     predicted = jnp.argmax(logits, axis=-1).astype(jnp.int32)
-    correct = predicted == targets
-    is_action = mask & (targets >= cfg.action_begin) & (targets < cfg.action_begin + cfg.num_action_tokens)
-    is_motion = mask & ~is_action & (targets != end_id)
-    n_motion, n_action = jnp.sum(is_motion), jnp.sum(is_action)
-    n_targets = jnp.sum(mask)
+    is_action = action_targets(targets, mask, action_begin=cfg.action_begin, num_action_tokens=cfg.num_action_tokens)
 
     # Action L1 in the dataset's own units: the first 7 action targets of a row are its action dimensions.
     order = jnp.argsort(~is_action, axis=1, stable=True)[:, :ACTION_DIM]
@@ -76,17 +63,10 @@ def batch_sums(model, batch: Batch, *, max_targets: int | None, table: Mapping[s
     pred = _unnormalize(centers[bins], batch.dataset_index, table)
     true = _unnormalize(batch.actions.astype(jnp.float32), batch.dataset_index, table)
     l1 = jnp.where(has_action, jnp.mean(jnp.abs(pred - true), axis=1), 0.0)
-    return {
-        "nll_sum": loss * jnp.maximum(n_targets, 1),  # token_metrics' loss is the masked mean
-        "num_targets": n_targets.astype(jnp.float32),
-        "motion_correct": jnp.sum(correct & is_motion).astype(jnp.float32),
-        "action_correct": jnp.sum(correct & is_action).astype(jnp.float32),
-        "num_motion_targets": n_motion.astype(jnp.float32),
-        "num_action_targets": n_action.astype(jnp.float32),
-        "action_l1_sum": jnp.sum(l1),
-        "action_rows": jnp.sum(has_action).astype(jnp.float32),
-        "dropped_targets": dropped.astype(jnp.float32),
-    }
+    sums = {k: m[k].astype(jnp.float32) for k in ("nll_sum", "num_targets", "motion_correct", "action_correct",
+                                                   "num_motion_targets", "num_action_targets")}
+    return {**sums, "action_l1_sum": jnp.sum(l1), "action_rows": jnp.sum(has_action).astype(jnp.float32),
+            "dropped_targets": dropped.astype(jnp.float32)}
 
 
 def finish_metrics(sums: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
