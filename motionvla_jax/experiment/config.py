@@ -133,7 +133,7 @@ PRESETS: dict[str, ExperimentConfig] = {
     "quick": ExperimentConfig(mode="quick", source_tasks=_SOURCES[:3], target_tasks=("handle-press-v3",
                                                                                    "drawer-close-v3"),
                               source_episodes=8, target_episodes=4, heldout_episodes=2, stage1_steps=150,
-                              stage2_steps=150, eval_episodes=4, eval_max_steps=30, model_image_size=28,
+                              stage2_steps=150, eval_episodes=4, eval_max_steps=40, model_image_size=28,
                               arms=("motion_pretrain", "action_only"), server_arm="action_only",
                               skip_motion_eval=()),
     # The real measurement: about 2 hours on 2 cores. Every arm; 3 seeds of the two pretrainings and w/o motion;

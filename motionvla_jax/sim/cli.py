@@ -35,6 +35,10 @@ def register(subparsers) -> None:
     mw.add_argument("--seed", type=int, default=0, help="first Meta-World MT1 seed of the initial states (default 0)")
     mw.add_argument("--camera", default=None, help="a Meta-World camera name (flipped upright) instead of the "
                                                    "default free camera that frames the table")
+    mw.add_argument("--robot", default=None,
+                    help="record as one of the simulated robots of sim/robots.py (mw_robot_slow_cm, "
+                         "mw_robot_fast_vel, mw_robot_m_left: other rate, units, axes, gripper), written as "
+                         "OUT/NAME/1.0.0 with its motionvla_dataset.json declaration (default: metaworld_v3)")
     mw.add_argument("--overwrite", action="store_true", help="replace a dataset made by a different request")
     mw.add_argument("--no-progress", action="store_true", help="no progress bar")
     mw.set_defaults(func=run_generate)
@@ -53,6 +57,7 @@ def register(subparsers) -> None:
 
 def run_generate(args: argparse.Namespace) -> int:
     from motionvla_jax import atomic
+    from motionvla_jax.sim import robots
     from motionvla_jax.sim.generate import GenerateConfig, generate
     from motionvla_jax.sim.metaworld_env import CameraConfig
 
@@ -62,12 +67,13 @@ def run_generate(args: argparse.Namespace) -> int:
         raise ValueError(f"--out must be a directory: {err}") from None
 
     camera = CameraConfig(name=args.camera) if args.camera else CameraConfig()
+    robot = robots.by_name(args.robot) if args.robot else robots.STANDARD
     config = GenerateConfig(tasks=args.tasks, episodes=args.episodes, out=args.out, image_size=args.image_size,
-                            seed=args.seed, camera=camera, overwrite=args.overwrite)
+                            seed=args.seed, camera=camera, overwrite=args.overwrite, robot=robot)
     result = generate(config, progress=not args.no_progress)
     failed = sum(result.failures.values())
-    print(f"wrote {result.path}: {sum(result.episodes.values())} episodes, {result.steps} steps at 10 Hz "
-          f"({failed} expert failures skipped)", file=sys.stderr)
+    print(f"wrote {result.path}: {sum(result.episodes.values())} episodes, {result.steps} steps at "
+          f"{robot.control_hz:g} Hz ({failed} expert failures skipped)", file=sys.stderr)
     return 0
 
 
