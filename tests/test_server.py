@@ -132,3 +132,34 @@ def test_wire_format_matches_openpi_both_ways():
     assert wire.packb(obj) == msgpack_numpy.packb(obj)
     with pytest.raises(wire.WireError, match="unsupported dtype"):
         wire.packb({"z": np.zeros(2, complex)})
+
+
+def test_requests_waiting_together_are_batched_up_to_max_batch(policy, monkeypatch):
+    """``max_batch > 1``: requests that wait while the model is busy run as one batch (the policy is called twice
+    for three requests here), and each client still gets exactly its own answer."""
+    import time
+
+    real, calls, busy = policy.infer_batch, [], threading.Event()
+    with PolicyServer(policy, ServerConfig(port=0, max_batch=3)) as running:
+        def infer_batch(images, *args, **kwargs):
+            calls.append(len(images))
+            if len(calls) == 1:  # the first request holds the model until the other two wait in the queue
+                busy.set()
+                deadline = time.monotonic() + 120
+                while running._queue.qsize() < 2 and time.monotonic() < deadline:
+                    time.sleep(0.01)
+            return real(images, *args, **kwargs)
+
+        monkeypatch.setattr(policy, "infer_batch", infer_batch)
+        clients = [_client(running) for _ in range(3)]
+        with concurrent.futures.ThreadPoolExecutor(3) as pool:
+            first = pool.submit(clients[0].infer, _obs(0))
+            assert busy.wait(120)
+            rest = [pool.submit(clients[i].infer, _obs(i)) for i in (1, 2)]
+            replies = [first.result(120)] + [f.result(120) for f in rest]
+    monkeypatch.undo()
+    assert calls == [3, 3]  # two model calls, each padded to the one batch shape of max_batch rows
+    for seed, reply in enumerate(replies):
+        expected = policy.infer(_obs(seed)["observation/image"], _obs(seed)["prompt"])
+        np.testing.assert_array_equal(reply["actions"][0], expected.action)
+        assert reply["motion"] == expected.motion

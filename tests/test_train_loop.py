@@ -194,3 +194,26 @@ def test_plot_metrics_writes_a_png(full_run, tmp_path, capsys):
     assert cli.main(["plot", "metrics", str(tmp_path / "nothing"), "--out", str(png)]) == 2
     assert "no metrics" in capsys.readouterr().err
 
+
+def test_hf_init_through_train_starts_from_the_imported_llm(data_dir, compile_cache, tmp_path):
+    """``init.kind="hf"`` (what every real run needs) through ``train()``: a Qwen2 exported as a Hugging Face
+    directory is the LLM the run starts from; its first step has the warmup's learning rate 0, so the step-1
+    checkpoint holds exactly the imported weights (seed 7; a run that ignored them would hold the seed-0 init)."""
+    from flax import nnx
+
+    from motionvla_jax.convert.qwen2 import export_hf
+    from motionvla_jax.models.qwen2 import Qwen2
+
+    base = config(data_dir)
+    assert base.optim.warmup_steps == 1  # step 0's learning rate is 0: nothing moves in the first update
+    imported = Qwen2(base.model.llm, rngs=nnx.Rngs(7))
+    export_hf(base.model.llm, nnx.state(imported, nnx.Param), tmp_path / "qwen")
+    run = base.replace(steps=1, init=dataclasses.replace(base.init, kind="hf", llm_dir=str(tmp_path / "qwen")),
+                       checkpoint=dataclasses.replace(base.checkpoint, every=1, async_save=False))
+    train(run, str(tmp_path / "run"))
+    loaded = load_inference(tmp_path / "run")
+    assert loaded.step == 1 and loaded.config.init.kind == "hf"
+    want = nnx.to_pure_dict(nnx.state(imported, nnx.Param))
+    got = nnx.to_pure_dict(nnx.state(loaded.model.llm, nnx.Param))
+    for (path, a), (_, b) in zip(jax.tree_util.tree_leaves_with_path(got), jax.tree_util.tree_leaves_with_path(want)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b), err_msg=str(path))
