@@ -135,8 +135,8 @@ def check_request(policy, obj: Mapping[str, Any], state) -> None:
                     if value in policy.statistics else f"the checkpoint knows {known}")
             raise RequestMismatchError(f"{UNNORM_KEY!r} {value!r} does not fit this server, which serves "
                                    f"{policy.unnorm_key!r} ({held}); the observation is of another robot or dataset")
-    width = state_width(policy)
-    if state is not None and width is not None and np.asarray(state).size != width:
+    width = state_width(policy)  # a model with a state token checks the state itself (Policy.prepare_state)
+    if state is not None and not policy.state_dim and width is not None and np.asarray(state).size != width:
         raise RequestMismatchError(f"'observation/state' has {np.asarray(state).size} values; dataset "
                                f"{policy.unnorm_key!r} of this checkpoint records {width}-D states (another robot's "
                                f"state?)")
