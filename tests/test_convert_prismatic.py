@@ -12,8 +12,6 @@ them, imports it, and compares patch features (second-to-last block), projector 
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -22,10 +20,9 @@ import pytest
 torch = pytest.importorskip("torch")
 transformers = pytest.importorskip("transformers")
 
-from motionvla_jax.convert import prismatic, timm_vit  # noqa: E402
+from motionvla_jax.convert import prismatic, prismatic_verify, timm_vit  # noqa: E402
 from motionvla_jax.convert.mapping import MappingError  # noqa: E402
 
-ROOT = Path(__file__).resolve().parent.parent
 TOL = 1e-4
 
 
@@ -189,8 +186,8 @@ def test_import_matches_pytorch_at_odd_configs(tmp_path, case):
     rng = np.random.default_rng(case)
     images = rng.integers(0, 256, (2, ref.image, ref.image, 3), dtype=np.uint8)
     tokens = rng.integers(0, ODD[case]["llm"]["vocab"], (2, 5), dtype=np.int32)
-    columns = prismatic.compared_columns(ODD[case]["llm"]["vocab"], cfg.llm.vocab)
-    diffs = prismatic.compare(prismatic.ours(imported, images, tokens), ref.forward(images, tokens), columns=columns)
+    columns = prismatic_verify.compared_columns(ODD[case]["llm"]["vocab"], cfg.llm.vocab)
+    diffs = prismatic_verify.compare(prismatic_verify.ours(imported, images, tokens), ref.forward(images, tokens), columns=columns)
     assert max(diffs.values()) <= TOL, diffs
     if ODD[case]["llm"]["vocab"] < 151936:  # the grown rows (action ids among them) hold the mean embedding
         table = np.asarray(imported.state["llm"]["embed_tokens"]["embedding"][...])
@@ -199,14 +196,14 @@ def test_import_matches_pytorch_at_odd_configs(tmp_path, case):
         assert any("151680 -> 151936" in note for note in imported.notes)
 
 
-def test_verify_command_prints_the_largest_difference(tmp_path):
+def test_verify_command_prints_the_largest_difference(tmp_path, capsys):
+    from motionvla_jax import cli
+
     ref = Reference(seed=3, **ODD[0])
     heads = ",".join(f"{k}={v}" for k, v in ref.heads.items())
     run = save_run(tmp_path / "run", ref.checkpoint())
-    result = subprocess.run([sys.executable, "-m", "motionvla_jax.cli", "convert", "verify", str(run),
-                             "--heads", heads], capture_output=True, text=True, cwd=ROOT)
-    assert result.returncode == 0, result.stderr
-    line = result.stdout.strip().splitlines()[-1]
+    assert cli.main(["convert", "verify", str(run), "--heads", heads]) == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
     assert line.startswith(f"prismatic {run}: max abs diff") and "<= tolerance 1.0e-04" in line, line
 
 
@@ -313,7 +310,7 @@ def test_export_then_import_round_trips_and_openvla_hf_layout_imports_the_same(t
         np.testing.assert_array_equal(np.asarray(value), flat[name], err_msg=name)
 
 
-def test_bad_checkpoints_are_one_line(tmp_path):
+def test_bad_checkpoints_are_one_line(tmp_path, capsys):
     ref = Reference(seed=7, **ODD[0])
     run = save_run(tmp_path / "run", ref.checkpoint())
     with pytest.raises(prismatic.PrismaticFormatError, match="attention heads .* pass --heads llm=N"):
@@ -330,8 +327,10 @@ def test_bad_checkpoints_are_one_line(tmp_path):
         import pickle
 
         pickle.dump({"model": {"projector": timm_vit.MappingError("payload")}}, fh)
-    result = subprocess.run([sys.executable, "-m", "motionvla_jax.cli", "convert", "import-prismatic",
-                             str(tmp_path / "code" / "x.pt"), "--out", str(tmp_path / "o")],
-                            capture_output=True, text=True, cwd=ROOT)
-    assert result.returncode != 0 and "Traceback" not in result.stderr
-    assert "refused: not loadable with weights_only=True" in result.stderr.strip().splitlines()[-1]
+    from motionvla_jax import cli
+
+    capsys.readouterr()
+    assert cli.main(["convert", "import-prismatic", str(tmp_path / "code" / "x.pt"), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "refused: not loadable with weights_only=True" in err.strip().splitlines()[-1]
+    assert not (tmp_path / "o").exists()

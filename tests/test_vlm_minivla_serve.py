@@ -6,12 +6,10 @@ among MiniVLA's action ids (151665..151920) for the same prompt and image."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
-from test_convert_prismatic import ODD, ROOT, Reference, save_run
+from test_convert_prismatic import ODD, Reference, save_run
 
 torch = pytest.importorskip("torch")
 websocket_client_policy = pytest.importorskip("openpi_client.websocket_client_policy")
@@ -37,7 +35,8 @@ def greedy_actions(ref: Reference, image: np.ndarray, prompt: np.ndarray) -> lis
     return ids[len(prompt):]
 
 
-def test_minivla_checkpoint_is_imported_served_and_answers_the_openpi_client(tmp_path):
+def test_minivla_checkpoint_is_imported_served_and_answers_the_openpi_client(tmp_path, capsys):
+    from motionvla_jax import cli
     from motionvla_jax.policy import Policy
     from motionvla_jax.policy.server import PolicyServer, ServerConfig
 
@@ -45,11 +44,10 @@ def test_minivla_checkpoint_is_imported_served_and_answers_the_openpi_client(tmp
     config = {"vla": {"vla_id": "tiny-minivla", "base_vlm": "prism-qwen25-extra-dinosiglip-224px+0_5b"}}
     run = save_run(tmp_path / "minivla-run", ref.checkpoint(), config=config, statistics=STATISTICS)
     heads = ",".join(f"{k}={v}" for k, v in ref.heads.items())  # tiny sizes: not the base VLM's published heads
-    result = subprocess.run([sys.executable, "-m", "motionvla_jax.cli", "convert", "import-prismatic", str(run),
-                             "--out", str(tmp_path / "imported"), "--heads", heads],
-                            capture_output=True, text=True, cwd=ROOT, timeout=600)
-    assert result.returncode == 0, result.stderr[-2000:]
-    summary = json.loads(result.stdout.strip().splitlines()[-1])
+    capsys.readouterr()
+    assert cli.main(["convert", "import-prismatic", str(run), "--out", str(tmp_path / "imported"),
+                     "--heads", heads]) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["layout"] == "prismatic" and summary["datasets"] == [DATASET]
     assert summary["action_ids"] == [151665, 151920]
 

@@ -56,17 +56,17 @@ def parse_heads(text: str | None) -> dict[str, int]:
 
 def is_prismatic(path: str) -> bool:
     """A ``.pt`` file, a run directory with ``checkpoints/``, or an OpenVLA HF directory."""
-    from motionvla_jax.convert.prismatic import is_openvla_dir
+    from motionvla_jax.convert.prismatic_files import is_openvla_dir
 
     p = Path(path)
     return p.suffix == ".pt" or (p / "checkpoints").is_dir() or p.name == "checkpoints" or is_openvla_dir(p)
 
 
 def verify(args: argparse.Namespace) -> int:
-    from motionvla_jax.convert import prismatic
+    from motionvla_jax.convert import prismatic_verify
 
-    diffs = prismatic.verify(args.hf_dir, seed=args.seed, heads=parse_heads(getattr(args, "heads", None)))
-    tol = args.tol if args.tol is not None else prismatic.VERIFY_TOLERANCE
+    diffs = prismatic_verify.verify(args.hf_dir, seed=args.seed, heads=parse_heads(getattr(args, "heads", None)))
+    tol = args.tol if args.tol is not None else prismatic_verify.VERIFY_TOLERANCE
     worst = max(diffs.values())
     ok = worst <= tol
     parts = ", ".join(f"{k} {v:.1e}" for k, v in diffs.items())
