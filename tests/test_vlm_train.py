@@ -5,8 +5,6 @@ finetune (projector + LLM) from the align run, held-out loss falling; the data r
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +14,6 @@ from motionvla_jax.data import llava
 from motionvla_jax.data.conversation_config import ConversationConfig
 from motionvla_jax.data.pipeline_config import PipelineConfig
 
-ROOT = Path(__file__).resolve().parent.parent
 COLOURS = {"red": (220, 30, 30), "green": (30, 200, 40), "blue": (40, 60, 230), "yellow": (230, 220, 30)}
 HELD_OUT = 8
 
@@ -93,7 +90,7 @@ def _run_preset(name: str, data: Path, annotations: str, workdir: Path, **init):
     train(config, str(workdir))
 
 
-def test_align_then_finetune_lowers_held_out_loss_and_eval_vlm_answers(tmp_path):
+def test_align_then_finetune_lowers_held_out_loss_and_eval_vlm_answers(tmp_path, capsys):
     path = colour_set(tmp_path / "data")
     align, finetune = tmp_path / "align", tmp_path / "finetune"
     _run_preset("tiny-vlm-align", tmp_path / "data", path.name, align)
@@ -101,12 +98,14 @@ def test_align_then_finetune_lowers_held_out_loss_and_eval_vlm_answers(tmp_path)
                 checkpoint=str(align))
     a, f = _eval_losses(align), _eval_losses(finetune)
     assert len(a) == 2 and len(f) == 2 and a[-1] < a[0] and f[-1] < f[0] < a[0], (a, f)
-    result = subprocess.run([sys.executable, "-m", "motionvla_jax.cli", "eval", "vlm", "--checkpoint", str(finetune),
-                             "--data-dir", str(tmp_path / "data"), "--show", "2", "--max-new-tokens", "8"],
-                            capture_output=True, text=True, cwd=ROOT, timeout=600)
-    assert result.returncode == 0, result.stderr[-3000:]
-    summary = json.loads(result.stdout.strip().splitlines()[-1])
+    from motionvla_jax import cli
+
+    capsys.readouterr()
+    assert cli.main(["eval", "vlm", "--checkpoint", str(finetune), "--data-dir", str(tmp_path / "data"), "--show", "2",
+                     "--max-new-tokens", "8"]) == 0
+    stdout = capsys.readouterr().out
+    summary = json.loads(stdout.strip().splitlines()[-1])
     assert summary["conversations"] == HELD_OUT and summary["num_targets"] > 0
     assert summary["loss"] == pytest.approx(f[-1], rel=0.05)  # eval.batches 1 x 8 rows is the whole held-out set
     assert len(summary["samples"]) == 2 and all(isinstance(s["answer"], str) for s in summary["samples"])
-    assert result.stdout.splitlines()[0].startswith("vlm ") and "token accuracy" in result.stdout.splitlines()[0]
+    assert stdout.splitlines()[0].startswith("vlm ") and "token accuracy" in stdout.splitlines()[0]
