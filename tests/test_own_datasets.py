@@ -172,7 +172,7 @@ def test_state_takes_no_action_keys_and_the_action_needs_a_gripper_index():
                         "state": {"key": "s", "gripper": {"open": "low"}}}, "x.json")
     assert info.value.problems == [
         "x.json: action.gripper_at: must be a non-negative integer index, got None",
-        "x.json: state.gripper: unknown key (known: key, position_at, rotation, rotation_at)"]
+        "x.json: state.gripper: unknown key (known: axes, key, position_at, rotation, rotation_at)"]
 
 
 def test_the_path_labeler_is_opted_into_and_needs_a_state():
