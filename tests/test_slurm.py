@@ -220,3 +220,26 @@ def test_requeue_at_the_time_limit_and_a_sweep_of_jobs(cluster, tmp_path):
     # Saved at the warning, requeued, resumed: the same losses as the run that was never stopped.
     for (step, a), (other, b) in zip(_losses(workdir), uninterrupted, strict=True):
         assert step == other and a == pytest.approx(b, abs=1e-6), (step, a, b)
+
+
+def test_sweep_over_values_prints_one_job_per_point_and_refuses_bad_specs(capsys, tmp_path):
+    """Without a cluster: the commands `--values` and `--slurm-args` produce (what the cluster test submits)."""
+    from motionvla_jax import cli
+
+    code = cli.main(["sweep", "{size}-finetune-libero_spatial", "--sizes", "tiny,0.5b", "--launcher", "slurm",
+                     "--root", str(tmp_path), "--values", "optim.lr=1e-3,2e-3", "--values=steps=5,7",
+                     "--slurm-args=--time=5 --gpus-per-node=0", "--dry-run", "--data-dir", "/d"])
+    out = capsys.readouterr().out
+    commands = [line for line in out.splitlines() if line.startswith("sbatch")]
+    assert code == 0 and len(commands) == 2 * 2 * 2  # sizes x learning rates x step counts
+    first = commands[0]
+    workdir = tmp_path / "tiny-finetune-libero_spatial" / "optim.lr=1e-3,steps=5"
+    assert f"--output={workdir}/slurm-%j.out --time=5 --gpus-per-node=0 " in first
+    assert first.endswith(f"train tiny-finetune-libero_spatial --workdir {workdir} --data-dir /d --optim.lr 1e-3 "
+                          f"--steps 5")
+    for bad, message in (("optim.lr", "expected PATH=V1,V2"), ("optim.lr=", "expected PATH=V1,V2"),
+                         ("optim.lr=-1", "optim.lr")):
+        code = cli.main(["sweep", "{size}-finetune-libero_spatial", "--sizes", "tiny", "--root", str(tmp_path),
+                         "--values", bad, "--dry-run"])
+        err = capsys.readouterr().err
+        assert code != 0 and message in err, (bad, err)

@@ -125,12 +125,12 @@ def _resolve(logical_axes, rules, mesh_axis_sizes, shape) -> tuple[PartitionSpec
                 if shape is not None:
                     size = math.prod(mesh_axis_sizes[a] for a in kept) * mesh_axis_sizes[axis]
                     if shape[dim] % size:
+                        product = " x ".join(f"{a}={mesh_axis_sizes[a]}" for a in [*kept, axis])
                         for rest in wanted[k:]:
                             if mesh_axis_sizes.get(rest, 1) > 1 and rest not in used:
-                                dropped.append(Fallback(dim, name, rest, f"{shape[dim]} is not divisible by {size} "
-                                                        f"({' x '.join(f'{a}={mesh_axis_sizes[a]}' for a in [*kept, axis])})"
-                                                        if rest == axis else
-                                                        f"follows {axis!r}, which does not divide {shape[dim]}"))
+                                why = (f"{shape[dim]} is not divisible by {size} ({product})" if rest == axis else
+                                       f"follows {axis!r}, which does not divide {shape[dim]}")
+                                dropped.append(Fallback(dim, name, rest, why))
                         break
             kept.append(axis)
         used.update(kept)

@@ -15,7 +15,8 @@ accelerator would run. From them and the step's FLOPs and bytes:
 XLA's cost analysis counts each loop body once (the layer stack is one ``scan``, the micro-batches another loop),
 so FLOPs are the analytic count (``train.flops``) and the bytes are the larger of XLA's count and the weights' own
 traffic (``weight_traffic``), both lower bounds (activations are left out of the second); collectives inside a
-``while`` loop are multiplied by its known trip count, read from the compiled program. Peak figures are the vendors' published numbers (``HARDWARE``); docs/training.md lists them with sources.
+``while`` loop are multiplied by its known trip count, read from the compiled program. Peak figures are the
+vendors' published numbers (``HARDWARE``); docs/training.md lists them with sources.
 """
 
 from __future__ import annotations

@@ -1,8 +1,9 @@
-"""`motionvla sweep PATTERN --sizes 0.5b,1.5b,3b [--values optim.lr=1e-5,3e-5] --launcher slurm|tpu|local --root DIR`.
+"""`motionvla sweep PATTERN --sizes 0.5b,1.5b,3b [--values PATH=V1,V2] --launcher slurm|tpu|local --root DIR`.
 
 The same stage at several model sizes, and with ``--values PATH=V1,V2,...`` (repeatable: every combination) at
 several values of any config field, one workdir per run (``ROOT/NAME`` or ``ROOT/NAME/PATH=V``), through one of the
-launchers in ``launch/``; ``--slurm-args`` adds sbatch options (a CPU cluster: ``--gpus-per-node=0``). ``PATTERN`` is a preset name with ``{size}`` (``{size}-finetune-libero_spatial``) or a shell pattern
+launchers in ``launch/``; ``--slurm-args`` adds sbatch options (a CPU cluster: ``--gpus-per-node=0``).
+``PATTERN`` is a preset name with ``{size}`` (``{size}-finetune-libero_spatial``) or a shell pattern
 (``*-pretrain-oxe7``). Every run's config is resolved and validated before anything is submitted, so a typo fails
 the whole sweep at once. ``--dry-run`` prints the commands instead of running them.
 """
