@@ -81,6 +81,13 @@ def test_every_arms_stage_masks_are_the_intended_ones():
         "motion_pretrain": 3, "action_pretrain": 3, "action_only": 3, "from_scratch": 1, "raw_motion": 1,
         "motion_drop": 1}
     assert len(plan) == len(set(runs)) == 7 + 12
+    # --uniform: the same arms on one metaworld_v3 source dataset; only the runs that depend on stage 1 move
+    uniform = config.replace(sources="uniform")
+    flat = exp.Layout(Path("/x"), "uniform")
+    assert exp.source_datasets(uniform) == (exp.DATASET,) and flat.source == Path("/x/data/source")
+    assert flat.run("motion_pretrain", 1) == Path("/x/runs/motion_pretrain-seed1")
+    assert layout.run("motion_pretrain", 1) == Path("/x/runs/discrepant/motion_pretrain-seed1")
+    assert layout.run("action_only", 1) == flat.run("action_only", 1)  # shared: no stage 1
 
 
 def test_command_line_overrides_reach_the_config(capsys):
