@@ -67,17 +67,12 @@ def test_reader_masks_assistant_turns_only_and_counts_what_it_skips(tmp_path):
         next(iter(strict))
 
 
-def _eval_losses(workdir: Path) -> list[float]:
-    rows = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
-    return [r["eval/loss"] for r in rows if "eval/loss" in r]
-
-
 def _run_preset(name: str, data: Path, annotations: str, workdir: Path, **init):
-    """A tiny VLM preset, shortened for the test (8 steps of 8 rows, held-out loss at steps 4 and 8)."""
+    """A tiny VLM preset, shortened for the test: 8 steps of 8 rows, checkpoints at steps 4 and 8."""
     import dataclasses
 
     from motionvla_jax.train import presets
-    from motionvla_jax.train.config import EvalConfig, InitConfig, LogConfig
+    from motionvla_jax.train.config import CheckpointConfig, InitConfig, LogConfig
     from motionvla_jax.train.loop import train
 
     base = presets.get(name)
@@ -85,27 +80,32 @@ def _run_preset(name: str, data: Path, annotations: str, workdir: Path, **init):
         steps=8, batch_size=8, max_targets=24,
         data=dataclasses.replace(base.data, data_dir=str(data), seq_len=64),
         vlm=dataclasses.replace(base.vlm, annotations=annotations, held_out=HELD_OUT),
-        eval=EvalConfig(every=4, batches=1), log=LogConfig(every=4, tensorboard=False, progress=False),
-        init=InitConfig(**init) if init else base.init)
+        checkpoint=CheckpointConfig(every=4, keep=2, async_save=False),
+        log=LogConfig(every=4, tensorboard=False, progress=False), init=InitConfig(**init) if init else base.init)
     train(config, str(workdir))
 
 
 def test_align_then_finetune_lowers_held_out_loss_and_eval_vlm_answers(tmp_path, capsys):
-    path = colour_set(tmp_path / "data")
-    align, finetune = tmp_path / "align", tmp_path / "finetune"
-    _run_preset("tiny-vlm-align", tmp_path / "data", path.name, align)
-    _run_preset("tiny-vlm-finetune", tmp_path / "data", path.name, finetune, kind="checkpoint",
-                checkpoint=str(align))
-    a, f = _eval_losses(align), _eval_losses(finetune)
-    assert len(a) == 2 and len(f) == 2 and a[-1] < a[0] and f[-1] < f[0] < a[0], (a, f)
     from motionvla_jax import cli
+    from motionvla_jax.eval.vlm import evaluate
 
+    data = tmp_path / "data"
+    path = colour_set(data)
+    align, finetune = tmp_path / "align", tmp_path / "finetune"
+    _run_preset("tiny-vlm-align", data, path.name, align)
+    _run_preset("tiny-vlm-finetune", data, path.name, finetune, kind="checkpoint", checkpoint=str(align))
+    # held-out loss of each saved step (one compiled scorer for all four: the same model shapes)
+    losses = {(run.name, step): evaluate(str(run / "checkpoints" / str(step)), data_dir=str(data), show=0)["loss"]
+              for run in (align, finetune) for step in (4, 8)}
+    a, f = [losses["align", 4], losses["align", 8]], [losses["finetune", 4], losses["finetune", 8]]
+    assert a[1] < a[0] and f[1] < f[0] < a[1], (a, f)  # align lowers it; finetune, from align, lowers it further
     capsys.readouterr()
-    assert cli.main(["eval", "vlm", "--checkpoint", str(finetune), "--data-dir", str(tmp_path / "data"), "--show", "2",
-                     "--max-new-tokens", "8"]) == 0
+    assert cli.main(["eval", "vlm", "--checkpoint", str(finetune), "--data-dir", str(data), "--show", "1",
+                     "--max-new-tokens", "6"]) == 0
     stdout = capsys.readouterr().out
     summary = json.loads(stdout.strip().splitlines()[-1])
     assert summary["conversations"] == HELD_OUT and summary["num_targets"] > 0
-    assert summary["loss"] == pytest.approx(f[-1], rel=0.05)  # eval.batches 1 x 8 rows is the whole held-out set
-    assert len(summary["samples"]) == 2 and all(isinstance(s["answer"], str) for s in summary["samples"])
+    assert summary["loss"] == pytest.approx(f[1], rel=1e-5)
+    assert len(summary["samples"]) == 1 and isinstance(summary["samples"][0]["answer"], str)
     assert stdout.splitlines()[0].startswith("vlm ") and "token accuracy" in stdout.splitlines()[0]
+    assert summary["samples"][0]["reference"] in stdout.splitlines()[1]
