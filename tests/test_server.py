@@ -136,21 +136,28 @@ def test_wire_format_matches_openpi_both_ways():
 
 def test_requests_waiting_together_are_batched_up_to_max_batch(policy, monkeypatch):
     """``max_batch > 1``: requests that wait while the model is busy run as one batch (the policy is called twice
-    for three requests here), and each client still gets exactly its own answer."""
+    for three requests here), and each client still gets exactly its own answer. Each request's prompt is checked
+    once (``Policy.prepare``), not again when the batch runs."""
     import time
 
-    real, calls, busy = policy.infer_batch, [], threading.Event()
+    real, calls, busy = policy.infer_prepared, [], threading.Event()
+    real_prompt, prompts = policy.inputs.checked_prompt, []
     with PolicyServer(policy, ServerConfig(port=0, max_batch=3)) as running:
-        def infer_batch(images, *args, **kwargs):
-            calls.append(len(images))
+        def infer_prepared(rows, *args, **kwargs):
+            calls.append(len(rows))
             if len(calls) == 1:  # the first request holds the model until the other two wait in the queue
                 busy.set()
                 deadline = time.monotonic() + 120
                 while running._queue.qsize() < 2 and time.monotonic() < deadline:
                     time.sleep(0.01)
-            return real(images, *args, **kwargs)
+            return real(rows, *args, **kwargs)
 
-        monkeypatch.setattr(policy, "infer_batch", infer_batch)
+        def checked_prompt(instruction, *args, **kwargs):
+            prompts.append(instruction)
+            return real_prompt(instruction, *args, **kwargs)
+
+        monkeypatch.setattr(policy, "infer_prepared", infer_prepared)
+        monkeypatch.setattr(policy.inputs, "checked_prompt", checked_prompt)
         clients = [_client(running) for _ in range(3)]
         with concurrent.futures.ThreadPoolExecutor(3) as pool:
             first = pool.submit(clients[0].infer, _obs(0))
@@ -159,6 +166,7 @@ def test_requests_waiting_together_are_batched_up_to_max_batch(policy, monkeypat
             replies = [first.result(120)] + [f.result(120) for f in rest]
     monkeypatch.undo()
     assert calls == [3, 3]  # two model calls, each padded to the one batch shape of max_batch rows
+    assert sorted(prompts) == sorted(_obs(i)["prompt"] for i in range(3))  # one check per request
     for seed, reply in enumerate(replies):
         expected = policy.infer(_obs(seed)["observation/image"], _obs(seed)["prompt"])
         np.testing.assert_array_equal(reply["actions"][0], expected.action)

@@ -31,6 +31,7 @@ import numpy as np
 
 from motionvla_jax.policy import wire
 from motionvla_jax.policy.observation import RequestMismatchError, check_request
+from motionvla_jax.policy.inputs import Fields
 from motionvla_jax.policy.policy import Policy, PolicyInputError
 
 logger = logging.getLogger(__name__)
@@ -104,6 +105,10 @@ class _Job:
     request: wire.Request
     future: asyncio.Future
     queued: float
+
+# A request's parts by their wire keys in error lines (the wire checked the images' dtype and shape already)
+_FIELDS = Fields(image=repr(wire.IMAGE_KEY), instruction="prompt", motion="motion", wrist_image=repr(wire.WRIST_KEY),
+                 state=repr(wire.STATE_KEY))
 
 
 class PolicyServer:
@@ -254,28 +259,23 @@ class PolicyServer:
                     job.future.set_result((result, timing))
 
     def _infer(self, jobs: list[_Job]) -> list:
-        """Runs on the worker thread. Each request is validated alone, so one bad one fails only itself."""
-        good, outcomes = [], [None] * len(jobs)
+        """Runs on the worker thread. Each request is checked and prepared alone, once (``Policy.prepare``), so one
+        bad one fails only itself; the prepared rows go to the model as they are."""
+        started = time.perf_counter()
+        rows, good, outcomes = [], [], [None] * len(jobs)
         for i, job in enumerate(jobs):
+            request = job.request
             try:
-                self.policy.checked_prompt(job.request.prompt, self.policy.check_motion(job.request.motion),
-                                           field="prompt")
-                self.policy.check_observation(job.request.wrist_image, job.request.state,
-                                              wrist_field=repr(wire.WRIST_KEY), state_field=repr(wire.STATE_KEY))
-                if self.policy.state_dim:  # its length and values (the wire checked the images' dtype and shape)
-                    self.policy.prepare_state(job.request.state, field=repr(wire.STATE_KEY))
+                rows.append(self.policy.prepare(request.image, request.prompt, motion=request.motion,
+                                                wrist_image=request.wrist_image, state=request.state,
+                                                fields=_FIELDS))
                 good.append(i)
             except PolicyInputError as err:
                 outcomes[i] = err
         if not good:
             return outcomes
-        rows = [jobs[i].request for i in good]
         pad = (self.config.max_batch - len(rows)) if self.config.max_batch > 1 else 0  # one batch shape: no recompiles
-        rows = rows + [rows[0]] * pad
-        batch = self.policy.infer_batch(
-            [r.image for r in rows], [r.prompt for r in rows], [r.motion for r in rows],
-            wrist_images=[r.wrist_image for r in rows] if self.policy.wrist_camera else None,
-            states=[r.state for r in rows] if self.policy.state_dim else None)
+        batch = self.policy.infer_prepared(rows + [rows[0]] * pad, started=started)
         timing = {"infer_ms": batch.timing["infer_ms"], "preprocess_ms": batch.timing["preprocess_ms"]}
         for row, i in enumerate(good):
             outcomes[i] = (batch.row(row), dict(timing))
