@@ -62,7 +62,8 @@ def _conf(d: Path, host: str) -> str:
         f"SlurmdPidFile={d}/slurmd.pid", f"SlurmctldLogFile={d}/slurmctld.log", f"SlurmdLogFile={d}/slurmd.log",
         "ProctrackType=proctrack/linuxproc", "TaskPlugin=task/none", "JobAcctGatherType=jobacct_gather/none",
         "AccountingStorageType=accounting_storage/none", "SchedulerType=sched/backfill",
-        "SchedulerParameters=bf_interval=1", "SelectType=select/cons_tres", "SelectTypeParameters=CR_Core",
+        "SchedulerParameters=bf_interval=1,sched_interval=2",  # a requeued job is started within seconds
+        "SelectType=select/cons_tres", "SelectTypeParameters=CR_Core",
         "MpiDefault=none", "ReturnToService=2", "SlurmdParameters=config_overrides", "KillWait=30", "MinJobAge=600",
         "MailProg=/bin/true",
         # 8 CPUs on a smaller machine (config_overrides): the three 2-task jobs run at the same time
