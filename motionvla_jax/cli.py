@@ -29,6 +29,9 @@ GROUPS = {
     "serve": "motionvla_jax.policy.cli",
     "analyze": "motionvla_jax.analysis.cli",
 }
+# Commands of a later room shown in an earlier room's group (their ``register(commands)`` gets the group's
+# subcommands): importing a Prismatic checkpoint writes a training run, which convert may not import.
+GROUP_EXTENSIONS = {"convert": ("motionvla_jax.train.prismatic_cli",)}
 
 
 class _UsageError(Exception):
@@ -90,7 +93,9 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     groups = parser.add_subparsers(dest="group", required=True, metavar="{" + ",".join(GROUPS) + "}")
     for name, module in GROUPS.items():
         if only is None or name == only:
-            importlib.import_module(module).register(groups)
+            commands = importlib.import_module(module).register(groups)
+            for extension in GROUP_EXTENSIONS.get(name, ()):
+                importlib.import_module(extension).register(commands)
         else:
             groups.add_parser(name, help=f"see `motionvla {name} --help`")
     return parser

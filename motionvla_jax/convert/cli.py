@@ -14,7 +14,9 @@ import time
 from motionvla_jax import flags
 
 
-def register(subparsers) -> None:
+def register(subparsers):
+    """The `convert` group; returns its subcommands so ``motionvla_jax.cli`` can add the train room's
+    import-prismatic / export-prismatic (they write training runs)."""
     parser = subparsers.add_parser("convert", help="convert Hugging Face checkpoints to and from our format")
     commands = parser.add_subparsers(dest="command", required=True)
 
@@ -46,10 +48,6 @@ def register(subparsers) -> None:
                      help="Prismatic / OpenVLA checkpoints: see import-prismatic")
     ver.set_defaults(func=_verify)
 
-    from motionvla_jax.convert import prismatic_cli
-
-    prismatic_cli.register(commands)  # import-prismatic / import-openvla, export-prismatic
-
     tiny = commands.add_parser("tiny-hf", help="write a tiny random Qwen2 checkpoint in the HF layout (config.json + "
                                                "model.safetensors) to try import-hf/verify/export-hf on")
     tiny.add_argument("out", help="output directory (created; must not hold a checkpoint yet)")
@@ -62,6 +60,7 @@ def register(subparsers) -> None:
     exp.add_argument("--max-shard-mb", type=flags.positive_float, default=None,
                      help="split into shards of at most this many MiB (> 0; default: one file)")
     exp.set_defaults(func=_export_hf)
+    return commands
 
 
 def _detect(hf_dir: str):
