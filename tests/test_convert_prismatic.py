@@ -334,3 +334,8 @@ def test_bad_checkpoints_are_one_line(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "Traceback" not in err and "refused: not loadable with weights_only=True" in err.strip().splitlines()[-1]
     assert not (tmp_path / "o").exists()
+    (tmp_path / "code" / "damaged.pt").write_bytes(b"not a checkpoint")  # neither a zip nor a pickle
+    assert cli.main(["convert", "import-prismatic", str(tmp_path / "code" / "damaged.pt"), "--out",
+                     str(tmp_path / "o")]) == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "damaged.pt: not a torch checkpoint" in last and "Traceback" not in last

@@ -114,6 +114,16 @@ def find_checkpoint_file(path: Path) -> tuple[Path, Path]:
     return steps[-1], run
 
 
+def _looks_like_torch_save(file: Path) -> bool:
+    """torch.save writes a zip archive (legacy: a pickle, whose first byte is the PROTO opcode 0x80); anything else
+    is damaged or another format, which torch would only report as a weights_only refusal."""
+    import zipfile
+
+    with open(file, "rb") as f:
+        first = f.read(1)
+    return first == b"\x80" or zipfile.is_zipfile(file)
+
+
 def read_prismatic(path: Path) -> tuple[dict[str, np.ndarray], Path]:
     """The flattened ``{MODULE.name: array}`` of a Prismatic ``.pt`` (read with ``weights_only=True``)."""
     import pickle
@@ -121,6 +131,9 @@ def read_prismatic(path: Path) -> tuple[dict[str, np.ndarray], Path]:
     import torch
 
     file, run = find_checkpoint_file(path)
+    if not _looks_like_torch_save(file):
+        raise PrismaticFormatError(f"{file}: not a torch checkpoint (neither torch.save's zip archive nor a pickle; "
+                                   "damaged or another format)")
     try:
         blob = torch.load(file, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as err:
